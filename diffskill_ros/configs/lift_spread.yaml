@@ -1,0 +1,47 @@
+# LiftSpread: lift the dough with the spatula onto the cutting board, then roll it flat.
+# Numbers from the original lift_spread.yml (reference section 2); differences are commented.
+name: LiftSpread
+horizon: 50
+num_stages: 2
+success_threshold: 0.88
+physics:
+  gravity: [0.0, -20.0, 0.0]
+  gravity_factor: 30.0
+  ground_friction: 1.5
+  floor_height: 0.046875          # the original's 3-cell floor band at n_grid 64
+  contact_softness: 666.0
+  scene_lo: [0.04, 0.0, 0.26]     # the grid covers only this box in the cpu profile
+  scene_hi: [0.84, 0.40, 0.74]
+  material: {youngs_modulus: 5000.0, poisson_ratio: 0.15, yield_stress: 200.0}
+tools:
+  - name: rolling_pin
+    shape: capsule
+    size: [0.15, 0.03]            # half length, radius; axis along world z
+    motion: rolling
+    init_pos: [0.3, 0.25, 0.5]
+    friction: 0.9
+    # The original's 6-dim layout had two zero-scale dims; we drop them (4 dims).
+    action: {names: [spin, yaw, dy, slide], scale: [0.7, 0.005, 0.005, 0.005]}
+    pos_lower: [0.0, 0.16, 0.0]
+    pos_upper: [1.0, 1.0, 1.0]
+  - name: spatula
+    shape: box
+    size: [0.1, 0.02, 0.1]
+    motion: rigid
+    init_pos: [0.65, 0.02, 0.5]
+    friction: 50.0
+    action: {names: [x, y, z, rx, ry, rz], scale: [0.01, 0.01, 0.0, 0.0, 0.0, 0.05]}
+    collides_with: [board]
+  - name: board
+    shape: box
+    size: [0.2, 0.07, 0.28]
+    motion: static
+    init_pos: [0.3, 0.05, 0.5]
+    friction: 5.0
+skills:
+  - {name: spatula, tools: [spatula], contact: [spatula]}   # original put the contact term on the pin (VERIFY bug)
+  - {name: rolling_pin, tools: [rolling_pin], contact: [rolling_pin]}
+  - {name: all, tools: [spatula, rolling_pin], contact: [spatula, rolling_pin]}
+camera: {center: [0.45, 0.07, 0.5], phi: -0.6, theta: 0.0, radius: 0.8, fov_deg: 60.0}
+loss: {sinkhorn_p: 1, sinkhorn_blur: 0.001, subsample: 500, contact_weight: 0.001, velocity_weight: 0.02}
+generator: {}

@@ -1,0 +1,1 @@
+"""Differentiable MLS-MPM dough simulator on Taichi (CPU by default)."""

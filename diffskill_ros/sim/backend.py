@@ -1,0 +1,92 @@
+"""The only place that calls ``ti.init``: pick the backend and precision once per process.
+
+Taichi keeps one global runtime; re-initialising destroys every field. So :func:`init_taichi`
+is idempotent for the same settings and refuses different ones after the first call.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import taichi as ti
+
+ARCHS = {"cpu": "cpu", "cuda": "cuda", "vulkan": "vulkan", "gpu": "gpu"}
+
+
+@dataclass(frozen=True)
+class Backend:
+    """Taichi runtime settings.
+
+    Args:
+        arch: 'cpu' (default), 'cuda', 'vulkan' or 'gpu' (best available).
+        precision: 'f32' (default) or 'f64' (tests of gradients).
+        threads: CPU threads; fixed because it is part of Taichi's offline-cache key.
+        debug: Taichi debug mode (bounds checks), slow.
+    """
+
+    arch: str = "cpu"
+    precision: str = "f32"
+    threads: int = 2
+    debug: bool = False
+
+    def __post_init__(self) -> None:
+        if self.arch not in ARCHS:
+            raise ValueError(f"unknown Taichi arch {self.arch!r}; choose one of {sorted(ARCHS)}")
+        if self.precision not in ("f32", "f64"):
+            raise ValueError(f"precision must be 'f32' or 'f64', got {self.precision!r}")
+
+
+_current: Backend | None = None
+
+
+def default_backend() -> Backend:
+    """Backend from the environment: DIFFSKILL_ARCH, DIFFSKILL_PRECISION, DIFFSKILL_THREADS."""
+    return Backend(
+        arch=os.environ.get("DIFFSKILL_ARCH", "cpu"),
+        precision=os.environ.get("DIFFSKILL_PRECISION", "f32"),
+        threads=int(os.environ.get("DIFFSKILL_THREADS", "2")),
+        debug=os.environ.get("DIFFSKILL_TAICHI_DEBUG", "0") == "1",
+    )
+
+
+def init_taichi(backend: Backend | None = None) -> Backend:
+    """Initialise Taichi once; return the active backend.
+
+    Calling again with ``None`` or the same settings is a no-op. Asking for different settings
+    after initialisation raises ``RuntimeError`` (it would silently destroy existing fields).
+    """
+    global _current
+    if _current is not None:
+        if backend is not None and backend != _current:
+            raise RuntimeError(f"Taichi already initialised with {_current}; cannot switch to {backend}")
+        return _current
+    backend = backend or default_backend()
+    arch = getattr(ti, ARCHS[backend.arch])
+    kwargs = dict(
+        arch=arch,
+        default_fp=ti.f64 if backend.precision == "f64" else ti.f32,
+        debug=backend.debug,
+        offline_cache=True,
+        log_level=ti.WARN,
+    )
+    if backend.arch == "cpu":
+        kwargs["cpu_max_num_threads"] = backend.threads
+    cache = os.environ.get("DIFFSKILL_TAICHI_CACHE")
+    if cache:
+        kwargs["offline_cache_file_path"] = cache
+    ti.init(**kwargs)
+    _current = backend
+    return backend
+
+
+def current_backend() -> Backend | None:
+    """The active backend, or None before :func:`init_taichi`."""
+    return _current
+
+
+def real_dtype():
+    """The Taichi float type of the active backend (f32 or f64)."""
+    if _current is None:
+        raise RuntimeError("call init_taichi() first")
+    return ti.f64 if _current.precision == "f64" else ti.f32
