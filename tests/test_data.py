@@ -1,0 +1,140 @@
+"""Trajectory format, manifest resume logic and dataset loading (synthetic data, CPU, fast)."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffskill_ros.data import (
+    CorruptTrajectoryError, DemoDataset, Manifest, ManifestMismatchError, Normalization, make_synthetic_dataset,
+    make_synthetic_trajectory, read_trajectory, reconcile, record_trajectory, scan_dataset, split_by_trajectory,
+    trajectory_filename, write_trajectory,
+)
+
+TOOLS = ("rolling_pin", "spatula")
+
+
+def _traj(index=0, skill="spatula", T=6, size=16):
+    return make_synthetic_trajectory(TOOLS, skill, index, T, seed=3, image_size=size)
+
+
+@pytest.mark.parametrize("compress", [True, False])
+def test_write_read_round_trip(tmp_path, compress):
+    tr = _traj()
+    p = tmp_path / trajectory_filename("train", 0, "spatula")
+    sha = write_trajectory(p, tr, compress=compress)
+    back = read_trajectory(p, expected_sha256=sha)
+    for k, v in tr.arrays().items():
+        np.testing.assert_array_equal(back.arrays()[k], v, err_msg=k)
+        assert back.arrays()[k].dtype == v.dtype
+    assert back.meta == tr.meta
+    assert back.meta.single_tool_id == 1 and back.meta.action_dim == 10
+    assert not list(tmp_path.glob(".*.tmp")), "temp file left behind"
+
+
+def test_reset_motion_may_be_empty(tmp_path):
+    tr = make_synthetic_trajectory(TOOLS, "rolling_pin", 1, 4, seed=0, image_size=16, reset_frames=0)
+    p = tmp_path / "a.npz"
+    write_trajectory(p, tr)
+    assert read_trajectory(p).reset_rgb.shape == (0, 16, 16, 3)
+
+
+def test_invalid_trajectory_is_not_written(tmp_path):
+    tr = _traj()
+    tr.depth = tr.depth[:-1]
+    with pytest.raises(ValueError, match="depth"):
+        write_trajectory(tmp_path / "x.npz", tr)
+    assert not list(tmp_path.iterdir())
+
+
+def test_corrupted_files_are_detected(tmp_path):
+    p = tmp_path / "a.npz"
+    sha = write_trajectory(p, _traj(), compress=False)
+    raw = bytearray(p.read_bytes())
+    # Flip a byte in the middle of the rgb payload: the zip still opens, the checksum catches it.
+    raw[len(raw) // 3] ^= 0xFF
+    p.write_bytes(bytes(raw))
+    with pytest.raises(CorruptTrajectoryError, match=str(p)):
+        read_trajectory(p)
+    with pytest.raises(CorruptTrajectoryError, match="manifest"):
+        read_trajectory(p, expected_sha256=sha)
+    p.write_bytes(bytes(raw[: len(raw) // 2]))  # truncated
+    with pytest.raises(CorruptTrajectoryError, match="unreadable"):
+        read_trajectory(p)
+
+
+def test_manifest_open_checks_settings(tmp_path):
+    kw = dict(task="T", generator_version="1", sim_profile="cpu", config_hash="abc")
+    Manifest.open(tmp_path, **kw)
+    assert Manifest.open(tmp_path, **kw).task == "T"
+    with pytest.raises(ManifestMismatchError, match="config_hash"):
+        Manifest.open(tmp_path, **{**kw, "config_hash": "other"})
+
+
+def test_resume_logic(tmp_path):
+    Manifest.open(tmp_path, task="Synthetic", generator_version="g", sim_profile="s", config_hash="h")
+    names = []
+    for i in range(3):
+        tr = _traj(i)
+        n = trajectory_filename("train", i, "spatula")
+        sha = write_trajectory(tmp_path / n, tr)
+        if i < 2:  # the third file "lost" its manifest update (kill -9 after the rename)
+            record_trajectory(tmp_path, n, sha, tr.meta, tr.horizon)
+        names.append(n)
+    m = Manifest.load(tmp_path)
+    assert m.is_finished(tmp_path, names[0], verify=True)
+    assert not m.is_finished(tmp_path, names[2])
+    # Corrupt file 1, leave a temp file of a killed writer.
+    raw = bytearray((tmp_path / names[1]).read_bytes())
+    raw[100] ^= 0x55
+    (tmp_path / names[1]).write_bytes(bytes(raw))
+    (tmp_path / f".{names[0]}.xyz.tmp").write_bytes(b"partial")
+    scan = scan_dataset(tmp_path)
+    assert scan.valid == [names[0], names[2]] and scan.unlisted == [names[2]]
+    assert list(scan.corrupt) == [names[1]] and scan.temp_files
+    reconcile(tmp_path)
+    m = Manifest.load(tmp_path)
+    assert sorted(m.trajectories) == [names[0], names[2]]
+    assert not (tmp_path / names[1]).exists() and not list(tmp_path.glob(".*.tmp"))
+    assert not m.is_finished(tmp_path, names[1])
+
+
+def test_split_by_trajectory_is_seeded_and_stratified():
+    groups = np.repeat([0, 1], 20)
+    tr, va = split_by_trajectory(groups, 0.1, seed=42)
+    tr2, va2 = split_by_trajectory(groups, 0.1, seed=42)
+    np.testing.assert_array_equal(va, va2)
+    assert len(va) == 4 and set(groups[va]) == {0, 1} and not set(tr) & set(va)
+    assert len(tr) + len(va) == 40
+
+
+def test_dataset_load(tmp_path):
+    make_synthetic_dataset(tmp_path, n_traj=5, T=4, tools=TOOLS, seed=0, image_size=16)
+    ds = DemoDataset.load(tmp_path)
+    assert ds.n_traj == 10 and ds.rgb.shape == (50, 16, 16, 3) and ds.actions.shape == (50, 10)
+    assert ds.is_transition.sum() == 40 and ds.action_tools == TOOLS
+    assert set(ds.tool_id) == {0, 1} and len(ds.val_idx) == 2
+    assert len(ds.manifest_digest) == 64
+    for i in range(ds.n_traj):  # demos use only their tool's dims
+        lo, hi = ds.action_slices[TOOLS[ds.tool_id[i]]]
+        a = ds.actions[ds.frames_of(np.array([i]), transitions_only=True)]
+        assert np.all(a[:, :lo] == 0) and np.all(a[:, hi:] == 0)
+
+
+def test_synthetic_dataset_is_deterministic(tmp_path):
+    m1 = make_synthetic_dataset(tmp_path / "a", 2, T=3, tools=TOOLS, seed=7, image_size=16)
+    m2 = make_synthetic_dataset(tmp_path / "b", 2, T=3, tools=TOOLS, seed=7, image_size=16)
+    assert m1.digest() == m2.digest()
+
+
+def test_normalization_maps_nan_to_far():
+    depth = np.array([[0.5, np.nan], [1.0, 0.75]], np.float32)
+    n = Normalization.fit(depth, np.array([-0.1, -0.3]))
+    d = n.normalize_depth(depth)
+    np.testing.assert_allclose(d, [[0.0, 1.0], [1.0, 0.5]])
+    x = n.rgbd_to_numpy(np.zeros((2, 2, 3), np.uint8), depth)
+    assert x.shape == (4, 2, 2) and x.dtype == np.float32
+    assert Normalization.from_dict(n.to_dict()) == n
+    with pytest.raises(ValueError):
+        Normalization(depth_near=1.0, depth_far=0.5)
