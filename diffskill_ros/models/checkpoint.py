@@ -1,0 +1,158 @@
+"""Checkpoints of a training run: safetensors weights (no pickle) + JSON, validated on load.
+
+A run directory holds::
+
+    checkpoint.json     format, version, model config, normalisation, dataset manifest SHA-256,
+                        and the SHA-256 of each weights file present
+    vae.safetensors     part 'vae'     (stage 1)
+    skills.safetensors  part 'skills'  (stage 2: policies, feasibility, reward)
+    bc.safetensors      part 'bc'      (BC baseline)
+
+Loading checks, in order, and raises :class:`CheckpointError` with the file and the reason: the
+JSON parses and has this format/version; the config builds; each requested part is present;
+each weights file's SHA-256 matches; tensor names and shapes match the config; optionally, the
+dataset manifest hash matches the caller's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from diffskill_ros.config import from_dict, to_dict
+from diffskill_ros.data.normalize import Normalization
+from diffskill_ros.data.trajectory import atomic_write_bytes, file_sha256
+from diffskill_ros.models.skill_set import PARTS, SkillModels, SkillModelsConfig
+
+CHECKPOINT_FORMAT = "diffskill_ros.skill_models"
+CHECKPOINT_VERSION = 1
+CHECKPOINT_JSON = "checkpoint.json"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, corrupt, or does not match the expected config or data."""
+
+
+def part_file(part: str) -> str:
+    """File name of a checkpoint part."""
+    return f"{part}.safetensors"
+
+
+def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iterable[str], manifest_digest: str,
+                    extra: Mapping[str, Any] | None = None) -> Path:
+    """Write the given parts' weights and (re)write ``checkpoint.json`` atomically.
+
+    Parts already in the run directory and not rewritten stay listed (e.g. stage 2 keeps the VAE).
+
+    Args:
+        run_dir: the run directory.
+        models: the models (their config and normalisation are stored).
+        parts: subset of ('vae', 'skills', 'bc') to write.
+        manifest_digest: SHA-256 of the dataset manifest the models were trained on.
+        extra: JSON-serialisable extras (training config, metrics).
+
+    Returns:
+        Path of ``checkpoint.json``.
+    """
+    d = Path(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    meta_path = d / CHECKPOINT_JSON
+    weights: dict[str, str] = {}
+    if meta_path.exists():
+        old = _read_json(meta_path)
+        if old.get("dataset_manifest_sha256") == manifest_digest and old.get("config") == to_dict(models.config):
+            weights = dict(old.get("weights", {}))
+    for part in parts:
+        if part not in PARTS:
+            raise ValueError(f"unknown part {part!r}; parts: {list(PARTS)}")
+        state = {k: v.detach().cpu().contiguous() for k, v in models.part_state(part).items()}
+        tmp = d / f".{part_file(part)}.tmp"
+        save_file(state, str(tmp), metadata={"format": CHECKPOINT_FORMAT, "part": part})
+        os.replace(tmp, d / part_file(part))
+        weights[part] = file_sha256(d / part_file(part))
+    doc = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": to_dict(models.config),
+           "normalization": models.normalization.to_dict(), "dataset_manifest_sha256": manifest_digest,
+           "weights": weights, "extra": dict(extra or {})}
+    text = json.dumps(doc, indent=1, sort_keys=True).encode()
+    atomic_write_bytes(meta_path, lambda f: f.write(text))
+    return meta_path
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise CheckpointError(f"{path} not found: not a training run directory (run diffskill_ros.train)") from e
+    except (ValueError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path} is corrupt (invalid JSON: {e})") from e
+    if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
+    if doc.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {doc.get('version')}, this code reads {CHECKPOINT_VERSION}")
+    return doc
+
+
+def read_checkpoint_info(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """The validated-format ``checkpoint.json`` document (no weights loaded)."""
+    return _read_json(Path(run_dir) / CHECKPOINT_JSON)
+
+
+def load_skill_models(run_dir: str | os.PathLike, device: str | torch.device = "cpu",
+                      parts: Iterable[str] = ("vae", "skills"), expected_manifest_digest: str | None = None,
+                      expected_config: SkillModelsConfig | None = None) -> SkillModels:
+    """Load a run's models for the planner / policy nodes (eval mode).
+
+    Args:
+        run_dir: training run directory.
+        device: torch device.
+        parts: parts that must be present and are loaded (others keep their initial weights).
+        expected_manifest_digest: if given, the checkpoint must come from this dataset.
+        expected_config: if given, the stored config must equal it.
+
+    Raises:
+        CheckpointError: with the file and the reason (see the module docstring).
+    """
+    d = Path(run_dir)
+    meta_path = d / CHECKPOINT_JSON
+    doc = _read_json(meta_path)
+    try:
+        config = from_dict(SkillModelsConfig, doc["config"])
+        norm = Normalization.from_dict(doc["normalization"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{meta_path}: invalid model config or normalization ({e})") from e
+    if expected_config is not None and config != expected_config:
+        raise CheckpointError(f"{meta_path}: model config differs from the expected one")
+    if expected_manifest_digest is not None and doc.get("dataset_manifest_sha256") != expected_manifest_digest:
+        raise CheckpointError(f"{meta_path}: trained on dataset manifest {str(doc.get('dataset_manifest_sha256'))[:12]}..., "
+                              f"expected {expected_manifest_digest[:12]}...")
+    models = SkillModels(config, norm)
+    state = models.state_dict()
+    for part in parts:
+        if part not in PARTS:
+            raise CheckpointError(f"unknown part {part!r}; parts: {list(PARTS)}")
+        path = d / part_file(part)
+        recorded = doc.get("weights", {}).get(part)
+        if recorded is None or not path.exists():
+            raise CheckpointError(f"{path}: part {part!r} missing from the run (train that stage first)")
+        if file_sha256(path) != recorded:
+            raise CheckpointError(f"{path}: SHA-256 does not match {CHECKPOINT_JSON} (corrupt or replaced file)")
+        try:
+            tensors = load_file(str(path))
+        except (SafetensorError, OSError, ValueError) as e:
+            raise CheckpointError(f"{path}: unreadable safetensors file ({e})") from e
+        want = {k for k in state if k.startswith(PARTS[part])}
+        if set(tensors) != want:
+            missing, unexpected = sorted(want - set(tensors))[:3], sorted(set(tensors) - want)[:3]
+            raise CheckpointError(f"{path}: tensor names do not match the config (missing {missing}, unexpected {unexpected})")
+        for k, v in tensors.items():
+            if v.shape != state[k].shape:
+                raise CheckpointError(f"{path}: {k} has shape {tuple(v.shape)}, config expects {tuple(state[k].shape)}")
+        state.update(tensors)
+    models.load_state_dict(state)
+    return models.to(device).eval()

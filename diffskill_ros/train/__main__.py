@@ -1,0 +1,78 @@
+"""``python -m diffskill_ros.train --data DIR --out RUN_DIR [--stage vae|skills|bc|all]``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from diffskill_ros.train.config import STAGES, TrainConfig
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in text.split(",") if v)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI's argument parser (defaults come from :class:`TrainConfig`)."""
+    d = TrainConfig()
+    p = argparse.ArgumentParser(
+        prog="python -m diffskill_ros.train",
+        description="Train DiffSkill's models on a demonstration dataset: stage 1 the RGB-D VAE (then frozen), "
+                    "stage 2 per-tool policies + feasibility + reward jointly on cached latents, and the BC "
+                    "baseline. Writes safetensors checkpoints, checkpoint.json, metrics.json, log.csv, "
+                    "loss_curves.png and vae_grid.png into --out.")
+    p.add_argument("--data", required=True, help="dataset directory (with manifest.json)")
+    p.add_argument("--out", required=True, help="run directory (created; 'skills'/'bc' continue it)")
+    p.add_argument("--stage", choices=STAGES, default=d.stage, help=f"what to train (default {d.stage})")
+    p.add_argument("--epochs", type=int, default=None, help="epochs of every stage (overridden by the per-stage flags)")
+    p.add_argument("--vae-epochs", type=int, default=None, help=f"stage-1 epochs (default {d.vae_epochs})")
+    p.add_argument("--skill-epochs", type=int, default=None, help=f"stage-2 epochs (default {d.skill_epochs})")
+    p.add_argument("--bc-epochs", type=int, default=None, help=f"BC epochs (default {d.bc_epochs})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"training seed (default {d.seed})")
+    p.add_argument("--split-seed", type=int, default=d.split_seed, help=f"train/val split seed (default {d.split_seed})")
+    p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="held-out trajectory fraction")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"per-tool batch (default {d.batch_size})")
+    p.add_argument("--vae-batch-size", type=int, default=d.vae_batch_size, help="VAE batch")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default {d.lr})")
+    p.add_argument("--n-buffer-neg", type=int, default=d.n_buffer_neg, help="feasibility negatives from other demos")
+    p.add_argument("--n-random-neg", type=int, default=d.n_random_neg, help="feasibility negatives from N(0, I)")
+    p.add_argument("--head-hidden", type=_ints, default=d.head_hidden,
+                   help="feasibility/reward MLP sizes, comma separated (reference 1024,1024,1024)")
+    p.add_argument("--policy-strides", type=_ints, default=d.policy_strides,
+                   help="policy conv strides, comma separated (reference 2,1,1,1)")
+    p.add_argument("--max-trajectories", type=int, default=None, help="use only the first n files")
+    p.add_argument("--threads", type=int, default=d.num_threads, help=f"torch CPU threads (default {d.num_threads})")
+    p.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard events")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def config_from_args(a: argparse.Namespace) -> TrainConfig:
+    """TrainConfig from parsed arguments."""
+    d = TrainConfig()
+
+    def ep(specific: int | None, default: int) -> int:
+        return specific if specific is not None else (a.epochs if a.epochs is not None else default)
+
+    return TrainConfig(
+        stage=a.stage, seed=a.seed, split_seed=a.split_seed, val_fraction=a.val_fraction,
+        vae_epochs=ep(a.vae_epochs, d.vae_epochs), skill_epochs=ep(a.skill_epochs, d.skill_epochs),
+        bc_epochs=ep(a.bc_epochs, d.bc_epochs), vae_batch_size=a.vae_batch_size, batch_size=a.batch_size, lr=a.lr,
+        n_buffer_neg=a.n_buffer_neg, n_random_neg=a.n_random_neg, head_hidden=a.head_hidden,
+        policy_strides=a.policy_strides, max_trajectories=a.max_trajectories, num_threads=a.threads,
+        tensorboard=not a.no_tensorboard, progress=not a.no_progress)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; prints the held-out metrics as JSON."""
+    a = build_parser().parse_args(argv)
+    from diffskill_ros.train.run import train_run  # heavy imports after --help
+
+    metrics = train_run(a.data, a.out, config_from_args(a))
+    print(json.dumps(metrics, indent=1, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""Training benchmark on a synthetic dataset: wall time and samples/s per stage."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from diffskill_ros.data.synthetic import make_synthetic_dataset
+from diffskill_ros.train.config import TrainConfig
+
+
+def bench_train(n_configs: int = 20, horizon: int = 50, tools: tuple[str, ...] = ("rolling_pin", "spatula"),
+                vae_epochs: int = 2, skill_epochs: int = 2, bc_epochs: int = 1, num_threads: int = 1,
+                seed: int = 0, workdir: str | None = None, full_epochs: dict[str, int] | None = None) -> dict[str, Any]:
+    """Time each training stage on a synthetic dataset.
+
+    Args:
+        n_configs: configurations (each demonstrated by every tool: n_configs * len(tools) demos).
+        horizon: action steps T per demo.
+        tools: synthetic tools.
+        vae_epochs, skill_epochs, bc_epochs: epochs timed per stage.
+        num_threads: torch threads.
+        seed: seed.
+        workdir: where to put data and run (a temp dir by default, removed afterwards).
+        full_epochs: epochs of a complete training per stage (default: :class:`TrainConfig`'s), used
+            to extrapolate ``projected_full_training_s``.
+
+    Returns:
+        ``{"dataset": {...}, "stages": {stage: {"wall_s", "samples_per_s", "epochs", "s_per_epoch"}},
+        "projected_full_training_s", "metrics": held-out metrics}``.
+    """
+    from diffskill_ros.train.run import train_run
+
+    tmp = tempfile.TemporaryDirectory() if workdir is None else None
+    root = Path(tmp.name if tmp else workdir)
+    try:
+        t0 = time.perf_counter()
+        make_synthetic_dataset(root / "data", n_configs, T=horizon, tools=tools, seed=seed)
+        gen_s = time.perf_counter() - t0
+        cfg = TrainConfig(stage="all", seed=seed, vae_epochs=vae_epochs, skill_epochs=skill_epochs,
+                          bc_epochs=bc_epochs, num_threads=num_threads, tensorboard=False, progress=False)
+        t0 = time.perf_counter()
+        m = train_run(root / "data", root / "run", cfg)
+        total = time.perf_counter() - t0
+    finally:
+        if tmp:
+            tmp.cleanup()
+    d = TrainConfig()
+    full = full_epochs or {"vae": d.vae_epochs, "skills": d.skill_epochs, "bc": d.bc_epochs}
+    stages = {}
+    for st, ep in (("vae", vae_epochs), ("skills", skill_epochs), ("bc", bc_epochs)):
+        wall = m.get(f"{st}_wall_s", 0.0)
+        stages[st] = {"wall_s": wall, "samples_per_s": m.get(f"{st}_samples_per_s", 0.0), "epochs": ep,
+                      "s_per_epoch": wall / ep if ep else 0.0}
+    projected = sum(stages[s]["s_per_epoch"] * full[s] for s in stages)
+    return {"dataset": {"n_configs": n_configs, "tools": list(tools), "horizon": horizon,
+                        "n_trajectories": m["n_trajectories"], "n_frames": m["n_frames"], "generate_s": gen_s},
+            "num_threads": num_threads, "stages": stages, "total_wall_s": total,
+            "projected_full_training_s": projected, "full_epochs": full,
+            "metrics": {k: v for k, v in m.items() if isinstance(v, float) and not k.endswith(("_wall_s", "_per_s"))}}

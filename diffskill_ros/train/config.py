@@ -1,0 +1,86 @@
+"""Training hyperparameters (one frozen dataclass; the CLI builds it from flags)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+STAGES = ("vae", "skills", "bc", "all")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Offline training of a task's models (reference section 4 numbers unless noted).
+
+    Args:
+        stage: 'vae' (stage 1), 'skills' (stage 2: policies + feasibility + reward, needs a
+            trained VAE in the run dir), 'bc' (the BC baseline) or 'all' (vae, skills, bc).
+        seed: seeds torch and numpy (same seed + data + threads = same run).
+        split_seed: seed of the 90/10 split by trajectory (reference 42).
+        val_fraction: held-out fraction of trajectories per tool.
+        vae_epochs: stage-1 epochs over all training frames + goal images.
+        skill_epochs: stage-2 epochs; one epoch = (training transitions per tool / batch_size) steps.
+        bc_epochs: BC epochs; one epoch = (all training transitions / batch_size) steps.
+        vae_batch_size: VAE batch.
+        batch_size: per-tool policy batch, and the number of feasibility positives and reward
+            samples per step (reference 256).
+        lr: Adam learning rate (1e-3).
+        hindsight_p: probability of relabelling a policy goal (0.5).
+        n_buffer_neg: feasibility negatives from other trajectories per tool and step
+            (reference script 2048; smaller default for CPU).
+        n_random_neg: feasibility negatives from N(0, I) latent pairs per tool and step.
+        latent_noise: std of the N(0, std^2) noise on cached latents (0.01).
+        w_action, w_done, w_feasibility, w_reward: loss weights (1, 1, 10, 1).
+        head_hidden: feasibility / reward MLP sizes (reference 3 x 1024).
+        policy_strides: strides of the policy's four 3 x 3 convs (reference 2, 1, 1, 1).
+        max_trajectories: use only the first n files of the dataset (quick runs).
+        num_threads: torch CPU threads.
+        tensorboard: also write TensorBoard events when the package is installed.
+        progress: show tqdm progress bars.
+    """
+
+    stage: str = "all"
+    seed: int = 0
+    split_seed: int = 42
+    val_fraction: float = 0.1
+    vae_epochs: int = 20
+    skill_epochs: int = 30
+    bc_epochs: int = 30
+    vae_batch_size: int = 64
+    batch_size: int = 128
+    lr: float = 1e-3
+    hindsight_p: float = 0.5
+    n_buffer_neg: int = 256
+    n_random_neg: int = 256
+    latent_noise: float = 0.01
+    w_action: float = 1.0
+    w_done: float = 1.0
+    w_feasibility: float = 10.0
+    w_reward: float = 1.0
+    head_hidden: tuple[int, ...] = (256, 256, 256)
+    policy_strides: tuple[int, ...] = (2, 2, 2, 1)
+    max_trajectories: int | None = None
+    num_threads: int = 1
+    tensorboard: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got {self.stage!r}")
+        for name in ("vae_epochs", "skill_epochs", "bc_epochs"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("vae_batch_size", "batch_size", "num_threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_buffer_neg < 0 or self.n_random_neg < 0 or self.n_buffer_neg + self.n_random_neg == 0:
+            raise ValueError("need n_buffer_neg + n_random_neg > 0 (both >= 0)")
+        if not 0.0 <= self.hindsight_p <= 1.0:
+            raise ValueError(f"hindsight_p must be in [0, 1], got {self.hindsight_p}")
+        if self.lr <= 0 or self.latent_noise < 0:
+            raise ValueError(f"need lr > 0 and latent_noise >= 0, got {self.lr}, {self.latent_noise}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+
+    def stages(self) -> tuple[str, ...]:
+        """The stages to run, in order."""
+        return ("vae", "skills", "bc") if self.stage == "all" else (self.stage,)

@@ -1,0 +1,103 @@
+"""Run a training job: load data, run the requested stages, checkpoint, report metrics and figures."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from diffskill_ros.data.dataset import DemoDataset
+from diffskill_ros.models.checkpoint import CHECKPOINT_JSON, CheckpointError, load_skill_models, save_checkpoint
+from diffskill_ros.models.heads import HeadConfig
+from diffskill_ros.models.policy import PolicyConfig
+from diffskill_ros.models.skill_set import SkillModels, SkillModelsConfig
+from diffskill_ros.models.vae import VAEConfig
+from diffskill_ros.train.bc_stage import train_bc
+from diffskill_ros.train.config import TrainConfig
+from diffskill_ros.train.logs import CSV_NAME, RunLogger
+from diffskill_ros.train.plots import plot_loss_curves, plot_vae_grid
+from diffskill_ros.train.prepared import PreparedData
+from diffskill_ros.train.skills_stage import train_skills
+from diffskill_ros.train.vae_stage import train_vae
+
+METRICS_JSON = "metrics.json"
+
+
+def seed_everything(seed: int, num_threads: int) -> None:
+    """Seed python, numpy and torch; fix the thread count; deterministic torch algorithms."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.set_num_threads(num_threads)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+
+
+def model_config_for(ds: DemoDataset, cfg: TrainConfig) -> SkillModelsConfig:
+    """Architecture for a dataset: its tools and action layout, image size, configured head/policy sizes."""
+    size = int(ds.rgb.shape[1])
+    vae = VAEConfig(image_size=size)
+    return SkillModelsConfig(
+        task=ds.task, action_tools=ds.action_tools,
+        action_slices=tuple(ds.action_slices[t] for t in ds.action_tools), vae=vae,
+        head=HeadConfig(latent_dim=vae.latent_dim, hidden=tuple(cfg.head_hidden)),
+        policy=PolicyConfig(action_dim=1, image_size=size, conv_strides=tuple(cfg.policy_strides)))
+
+
+def train_run(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: TrainConfig) -> dict[str, Any]:
+    """Train the stages ``cfg`` asks for and write everything into ``run_dir``.
+
+    Stages 'skills' and 'bc' alone continue a run directory whose VAE (and config, data) match.
+
+    Returns:
+        Held-out metrics and per-stage wall time / throughput (also in ``run_dir/metrics.json``).
+
+    Raises:
+        CheckpointError: 'skills' without a matching trained VAE in ``run_dir``.
+    """
+    seed_everything(cfg.seed, cfg.num_threads)
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    ds = DemoDataset.load(data_dir, cfg.val_fraction, cfg.split_seed, cfg.max_trajectories)
+    data = PreparedData.from_dataset(ds)
+    mcfg = model_config_for(ds, cfg)
+    stages = cfg.stages()
+    metrics: dict[str, Any] = {}
+    if "vae" not in stages and (run / CHECKPOINT_JSON).exists():
+        parts = ("vae",) if "skills" in stages else ()
+        models = load_skill_models(run, parts=parts, expected_manifest_digest=ds.manifest_digest, expected_config=mcfg)
+        if models.normalization != data.norm:
+            raise CheckpointError(f"{run / CHECKPOINT_JSON}: normalisation differs from the data's (other split?)")
+        models.train()
+        if (run / METRICS_JSON).exists():
+            metrics.update(json.loads((run / METRICS_JSON).read_text()))
+    elif "skills" in stages and "vae" not in stages:
+        raise CheckpointError(f"{run / CHECKPOINT_JSON} not found: run --stage vae first (or --stage all)")
+    else:
+        models = SkillModels(mcfg, data.norm)
+    metrics.update({"task": ds.task, "n_trajectories": ds.n_traj, "n_train": int(ds.train_idx.size),
+                    "n_val": int(ds.val_idx.size), "n_frames": int(ds.rgb.shape[0]),
+                    "dataset_manifest_sha256": ds.manifest_digest})
+    logger = RunLogger(run, tensorboard=cfg.tensorboard)
+    try:
+        for stage in stages:
+            fn = {"vae": train_vae, "skills": train_skills, "bc": train_bc}[stage]
+            target = models.vae if stage == "vae" else models
+            metrics.update(fn(target, data, cfg, logger))
+            save_checkpoint(run, models, [stage], ds.manifest_digest,
+                            extra={"train_config": dataclasses.asdict(cfg), "metrics": metrics})
+            (run / METRICS_JSON).write_text(json.dumps(metrics, indent=1, sort_keys=True))
+    finally:
+        logger.close()
+    plot_loss_curves(run / CSV_NAME, run / "loss_curves.png")
+    val = ds.frames_of(data.split_trajs("val"))
+    pick = val[np.linspace(0, val.size - 1, min(8, val.size)).astype(int)]
+    plot_vae_grid(models, data.frames(pick), run / "vae_grid.png", seed=cfg.seed)
+    metrics["checkpoint_bytes"] = sum(p.stat().st_size for p in run.glob("*.safetensors"))
+    (run / METRICS_JSON).write_text(json.dumps(metrics, indent=1, sort_keys=True))
+    return metrics

@@ -1,0 +1,213 @@
+"""Stage 2: per-tool policies, feasibility predictors and the reward predictor, trained jointly.
+
+The VAE is frozen; every frame and goal image is encoded once (mean latents) and the cached
+latents get N(0, latent_noise^2) noise in training. Loss per step
+= sum_k [w_action * MSE(action_k) + w_done * BCE(done_k) + w_feasibility * BCE_w(feas_k)]
+  + w_reward * MSE(reward), with each module's best weights chosen by its own validation loss.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+from tqdm import tqdm
+
+from diffskill_ros.models.skill_set import SkillModels
+from diffskill_ros.train.config import TrainConfig
+from diffskill_ros.train.logs import RunLogger
+from diffskill_ros.train.prepared import PreparedData
+from diffskill_ros.train.sampling import (
+    PolicyBatch, feasibility_weights, sample_feasibility_batch, sample_frames, sample_policy_batch,
+)
+
+_VAL_N = 512
+
+
+@torch.no_grad()
+def cache_latents(models: SkillModels, data: PreparedData, batch: int = 512) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean latents of every frame (F, dimz) and goal image (N, dimz)."""
+    models.vae.eval()
+    zf = torch.cat([models.vae.encode(data.obs[i: i + batch].float())[0] for i in range(0, data.obs.shape[0], batch)])
+    zg = torch.cat([models.vae.encode(data.goals[i: i + batch].float())[0] for i in range(0, data.goals.shape[0], batch)])
+    return zf, zg
+
+
+@dataclass
+class _Latents:
+    frames: torch.Tensor
+    goals: torch.Tensor
+    noise: float
+    gen: torch.Generator
+
+    def get(self, idx: np.ndarray, goals: bool = False, noisy: bool = True) -> torch.Tensor:
+        z = (self.goals if goals else self.frames)[torch.from_numpy(np.asarray(idx, np.int64))]
+        if noisy and self.noise > 0:
+            z = z + torch.randn(z.shape, generator=self.gen) * self.noise
+        return z
+
+
+def policy_loss(models: SkillModels, data: PreparedData, tool: int, pb: PolicyBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    """(action MSE over the tool's dims, done BCE) of one policy batch."""
+    lo, hi = models.config.action_slices[tool]
+    a_pred, done_logit = models.policies[tool](data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame))
+    target = data.actions[torch.from_numpy(pb.frame)][:, lo:hi]
+    return F.mse_loss(a_pred, target), F.binary_cross_entropy_with_logits(done_logit, torch.from_numpy(pb.done))
+
+
+def feasibility_loss(models: SkillModels, tool: int, z_t: torch.Tensor, z_g: torch.Tensor, label: torch.Tensor,
+                     weight: torch.Tensor) -> torch.Tensor:
+    """Balanced (weights sum to 1) binary cross-entropy of f_tool on latent pairs."""
+    logits = models.feasibility[tool].logits(z_t, z_g)
+    return (F.binary_cross_entropy_with_logits(logits, label, reduction="none") * weight).sum()
+
+
+class _Sampler:
+    """Draws the stage-2 batches of one split."""
+
+    def __init__(self, data: PreparedData, cfg: TrainConfig, split: str, rng: np.random.Generator,
+                 lat: _Latents, n: int) -> None:
+        self.data, self.cfg, self.rng, self.lat, self.n = data, cfg, rng, lat, n
+        self.tool_trajs = [data.tool_trajs(k, split) for k in range(data.ds.n_tools)]
+        self.all_trajs = data.split_trajs(split)
+        nb, nr = cfg.n_buffer_neg, cfg.n_random_neg
+        self.weight = torch.from_numpy(feasibility_weights(n, nb, nr))
+        self.label = torch.cat([torch.ones(n), torch.zeros(nb + nr)])
+
+    def policy(self, k: int, hindsight_p: float | None = None) -> PolicyBatch:
+        p = self.cfg.hindsight_p if hindsight_p is None else hindsight_p
+        return sample_policy_batch(self.data.index, self.tool_trajs[k], self.n, self.rng, p, self.data.done_orig)
+
+    def feasibility(self, k: int, noisy: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        fb = sample_feasibility_batch(self.data.index, self.tool_trajs[k], self.all_trajs, self.n,
+                                      self.cfg.n_buffer_neg, self.cfg.n_random_neg, self.rng)
+        zr = torch.randn((2, fb.n_random, self.lat.frames.shape[1]), generator=self.lat.gen)
+        z_t = torch.cat([self.lat.get(fb.frame_t, noisy=noisy), zr[0]])
+        z_g = torch.cat([self.lat.get(fb.frame_g, noisy=noisy), zr[1]])
+        return z_t, z_g
+
+    def reward(self, noisy: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        tr, frame = sample_frames(self.data.index, self.all_trajs, self.n, self.rng)
+        return (self.lat.get(frame, noisy=noisy), self.lat.get(tr, goals=True, noisy=noisy),
+                self.data.reward_target[torch.from_numpy(frame)])
+
+
+def _step_losses(models: SkillModels, data: PreparedData, s: _Sampler, batches: dict, cfg: TrainConfig) -> dict:
+    out: dict[str, torch.Tensor] = {}
+    for k in range(data.ds.n_tools):
+        la, ld = policy_loss(models, data, k, batches[f"pol{k}"])
+        z_t, z_g = batches[f"feas{k}"]
+        out[f"action_{k}"], out[f"done_{k}"] = la, ld
+        out[f"feas_{k}"] = feasibility_loss(models, k, z_t, z_g, s.label, s.weight)
+    z_t, z_g, r = batches["reward"]
+    out["reward"] = F.mse_loss(models.reward(z_t, z_g), r)
+    return out
+
+
+def _total(losses: dict, cfg: TrainConfig) -> torch.Tensor:
+    w = {"action": cfg.w_action, "done": cfg.w_done, "feas": cfg.w_feasibility, "reward": cfg.w_reward}
+    return sum(w[name.split("_")[0]] * v for name, v in losses.items())
+
+
+def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logger: RunLogger) -> dict[str, float]:
+    """Train policies, feasibility and reward in place (best val weights per module loaded at the end)."""
+    torch.manual_seed(cfg.seed + 2)
+    gen = torch.Generator().manual_seed(cfg.seed + 3)
+    zf, zg = cache_latents(models, data)
+    lat = _Latents(zf, zg, cfg.latent_noise, gen)
+    K = data.ds.n_tools
+    train_s = _Sampler(data, cfg, "train", np.random.default_rng([cfg.seed, 3]), lat, cfg.batch_size)
+    val_gen = torch.Generator().manual_seed(cfg.seed + 4)
+    val_lat = _Latents(zf, zg, 0.0, val_gen)
+    val_s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 4]), val_lat, _VAL_N)
+    val_batches = {**{f"pol{k}": val_s.policy(k) for k in range(K)},
+                   **{f"feas{k}": val_s.feasibility(k, noisy=False) for k in range(K)}, "reward": val_s.reward(False)}
+    for m in models.vae.parameters():
+        m.requires_grad_(False)
+    params = [p for n, p in models.named_parameters() if n.startswith(("policies.", "feasibility.", "reward."))]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    modules = {**{f"policies.{k}": (f"action_{k}", f"done_{k}") for k in range(K)},
+               **{f"feasibility.{k}": (f"feas_{k}",) for k in range(K)}, "reward": ("reward",)}
+    best = {m: float("inf") for m in modules}
+    best_state = copy.deepcopy(models.state_dict())
+    n_train_tr = max(int(data.index.horizon[t].sum()) for t in train_s.tool_trajs)
+    steps = max(1, int(np.ceil(n_train_tr / cfg.batch_size)))
+    n_samples, t0 = 0, time.perf_counter()
+    for epoch in range(cfg.skill_epochs):
+        models.train()
+        models.vae.eval()
+        sums: dict[str, float] = {}
+        bar = tqdm(range(steps), desc=f"skills {epoch + 1}/{cfg.skill_epochs}", disable=not cfg.progress, leave=False)
+        for _ in bar:
+            batches = {**{f"pol{k}": train_s.policy(k) for k in range(K)},
+                       **{f"feas{k}": train_s.feasibility(k) for k in range(K)}, "reward": train_s.reward()}
+            losses = _step_losses(models, data, train_s, batches, cfg)
+            total = _total(losses, cfg)
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            opt.step()
+            n_samples += K * cfg.batch_size
+            for name, v in {**losses, "total": total}.items():
+                sums[name] = sums.get(name, 0.0) + float(v.detach())
+            bar.set_postfix(loss=f"{float(total.detach()):.3f}")
+        models.eval()
+        with torch.no_grad():
+            val = {n: float(v) for n, v in _step_losses(models, data, val_s, val_batches, cfg).items()}
+        val["total"] = float(_total(val, cfg))
+        logger.log("skills", epoch, "train", {n: v / steps for n, v in sums.items()})
+        logger.log("skills", epoch, "val", val)
+        state = models.state_dict()
+        for mod, names in modules.items():
+            v = sum(val[n] for n in names)
+            if v < best[mod]:
+                best[mod] = v
+                for key in state:
+                    if key.startswith(mod + "."):
+                        best_state[key] = state[key].detach().clone()
+    models.load_state_dict(best_state)
+    wall = time.perf_counter() - t0
+    out = evaluate_skills(models, data, lat, cfg)
+    out.update({"skills_wall_s": wall, "skills_samples_per_s": n_samples / max(wall, 1e-9)})
+    return out
+
+
+@torch.no_grad()
+def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg: TrainConfig) -> dict[str, float]:
+    """Held-out metrics: per-tool action MSE / done accuracy (original goals), feasibility accuracy
+    on positives, buffer and random negatives, reward MSE in Sinkhorn units."""
+    models.eval()
+    noiseless = _Latents(lat.frames, lat.goals, 0.0, torch.Generator().manual_seed(cfg.seed + 5))
+    s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 5]), noiseless, _VAL_N)
+    out: dict[str, float] = {}
+    names = data.ds.action_tools
+    for k in range(data.ds.n_tools):
+        pb = s.policy(k, hindsight_p=0.0)
+        lo, hi = models.config.action_slices[k]
+        a, d = models.policies[k](data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame))
+        out[f"action_mse/{names[k]}"] = float(F.mse_loss(a, data.actions[torch.from_numpy(pb.frame)][:, lo:hi]))
+        out[f"done_acc/{names[k]}"] = float(((d > 0).float() == torch.from_numpy(pb.done)).float().mean())
+        z_t, z_g = s.feasibility(k, noisy=False)
+        p = models.feasibility[k](z_t, z_g)
+        n, nb = _VAL_N, cfg.n_buffer_neg
+        acc_pos = float((p[:n] > 0.5).float().mean())
+        acc_buf = float((p[n: n + nb] < 0.5).float().mean()) if nb else float("nan")
+        acc_rand = float((p[n + nb:] < 0.5).float().mean()) if cfg.n_random_neg else float("nan")
+        acc_neg = float((p[n:] < 0.5).float().mean())
+        out[f"feas_acc/{names[k]}"] = 0.5 * (acc_pos + acc_neg)
+        out[f"feas_acc_pos/{names[k]}"] = acc_pos
+        out[f"feas_acc_buffer_neg/{names[k]}"] = acc_buf
+        out[f"feas_acc_random_neg/{names[k]}"] = acc_rand
+    trajs = data.split_trajs("val")
+    frames = data.ds.frames_of(trajs)
+    z_t, z_g = noiseless.get(frames, noisy=False), noiseless.get(data.ds.traj_of_frame[frames], goals=True, noisy=False)
+    pred = models.reward_value(z_t, z_g)
+    true = torch.from_numpy(-data.ds.emd[frames])
+    out["reward_mse"] = float(F.mse_loss(pred, true))
+    out["reward_rmse"] = out["reward_mse"] ** 0.5
+    out["reward_target_std"] = float(true.std()) if true.numel() > 1 else 0.0
+    out["feas_acc"] = float(np.mean([out[f"feas_acc/{n}"] for n in names]))
+    return out
