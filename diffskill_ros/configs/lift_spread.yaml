@@ -44,4 +44,32 @@ skills:
   - {name: all, tools: [spatula, rolling_pin], contact: [spatula, rolling_pin]}
 camera: {center: [0.45, 0.07, 0.5], phi: -0.6, theta: 0.0, radius: 0.8, fov_deg: 60.0}
 loss: {sinkhorn_p: 1, sinkhorn_blur: 0.001, subsample: 500, contact_weight: 0.001, velocity_weight: 0.02}
-generator: {}
+# Seeded (initial state, goal) generator (diffskill_ros/tasks/generators.py). Every key is
+# required; unknown keys are rejected. Differences from the original liftspread_generator.py:
+#  - radii, positions and sizes are drawn uniformly over the original's linspace ranges (not on its
+#    10-point grids), so fixed train/val/test splits never share a configuration;
+#  - dough rests `clearance` above the surface under it (board top, or the floor/spatula top,
+#    whichever is higher) instead of overlapping the board/spatula by 1-2 cm and being pushed out
+#    by the first simulation steps;
+#  - one configuration = one (init, goal) pair drawn from `pairs` for its split.
+generator:
+  kind: liftspread
+  version: "1"
+  clearance: 0.002                 # m between the dough and the surface it rests on
+  sampling: jittered               # original: uniform
+  particles_by_profile: {}         # explicit counts per profile name; otherwise particle density
+  splits: {train: 1000, val: 100, test: 50}
+  pairs:                           # (init kind, goal kind), one drawn uniformly per configuration
+    train: [[board_sphere, board_sphere], [board_sphere, flat_box], [spatula_sphere, board_sphere], [spatula_sphere, flat_box]]
+    val: [[board_sphere, board_sphere], [board_sphere, flat_box], [spatula_sphere, board_sphere], [spatula_sphere, flat_box]]
+    test: [[spatula_sphere, board_sphere], [spatula_sphere, flat_box], [spatula_sphere, flat_box]]  # eval pairs start on the spatula
+  same_radius: false               # init and goal spheres draw their radii independently (original)
+  sphere_radius: [0.04, 0.07]      # m
+  board_sphere_x: [0.32, 0.38]     # m, sphere centre x on the board (z = board centre z)
+  flat_width: [0.26, 0.30]         # m, x extent of the flat target
+  flat_thickness: [0.025, 0.04]    # m, y extent
+  flat_depth: 0.16                 # m, z extent
+  flat_x: [0.25, 0.35]             # m, centre x
+  roller_x_shift: [-0.08, 0.02]    # m, added to the pin's init x
+  roller_height: [0.04, 0.14]      # m, pin y = board top + clearance + max(init 2r, goal height) + this;
+                                   # original: 2 r_init + 0.1 + this (and min_y 0.19 for flat targets)

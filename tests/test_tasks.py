@@ -1,0 +1,124 @@
+"""Task YAMLs and the seeded (init, goal) generators: validity, determinism, disjoint splits."""
+
+import numpy as np
+import pytest
+
+from diffskill_ros.config import PROFILES
+from diffskill_ros.tasks import TASK_NAMES, load_task
+from diffskill_ros.tasks import shapes
+from diffskill_ros.tasks.generators import (SPLITS, Configuration, domain_bounds, eval_configurations,
+                                            make_configuration, split_size, validate_particles)
+
+INDICES = (0, 1, 7)
+
+
+@pytest.fixture(scope="module", params=TASK_NAMES)
+def task(request):
+    return load_task(request.param)
+
+
+def test_all_yamls_load():
+    expected = {"LiftSpread": (0.88, 2), "GatherTransport": (0.65, 2), "CutRearrange": (0.8, 3),
+                "Lift": (0.7, 1), "Spread": (0.4, 1)}
+    for name in TASK_NAMES:
+        t = load_task(name)
+        assert (t.success_threshold, t.num_stages) == expected[name]
+        assert t.horizon == 50
+        assert t.skills[-1].name == "all" and len(t.skills) == len(t.actuated_tools) + 1
+    gt, cr = load_task("GatherTransport"), load_task("CutRearrange")
+    assert gt.loss.velocity_weight == 0.0 and gt.action_dim == 13
+    assert cr.physics.quality_multiplier == 1.25 and cr.physics.particle_lower_bound_cells == 1.0
+    assert cr.physics.material.yield_stress == 150.0 and cr.action_dim == 10
+    assert cr.tool("knife").action.dim == 3 and cr.tool("gripper").action.dim == 7
+
+
+@pytest.mark.parametrize("split", SPLITS)
+def test_configurations_valid(task, split):
+    lo, hi = domain_bounds(task)
+    for i in INDICES:
+        c = make_configuration(task, split, i)
+        assert isinstance(c, Configuration) and c.task == task.name and c.generator_version
+        for x in (c.init_particles, c.goal_particles):
+            assert x.dtype == np.float32 and x.ndim == 2 and x.shape[1] == 3
+            assert len(x) <= PROFILES["cpu"].max_particles
+            assert np.all(x >= lo) and np.all(x <= hi)
+            assert not x.flags.writeable
+        assert validate_particles(task, c.init_particles, "cpu", c.tool_overrides) == []
+        assert validate_particles(task, c.goal_particles, "cpu", c.tool_overrides) == []
+
+
+def test_validator_catches_tool_penetration(task):
+    c = make_configuration(task, "train", 0)
+    tool = task.actuated_tools[0]
+    pos = np.asarray(c.tool_overrides.get(tool.name, tool.init_pos))
+    if tool.shape == "gripper":  # a finger centre
+        pos = pos + np.array([0.0, 0.0, tool.gap[0] / 2])
+    bad = np.concatenate([c.init_particles, pos[None].astype(np.float32)])
+    assert any("inside tool" in p for p in validate_particles(task, bad, "cpu", c.tool_overrides))
+    outside = np.concatenate([c.init_particles, np.array([[2.0, 0.2, 0.5]], np.float32)])
+    assert any("outside the domain" in p for p in validate_particles(task, outside, "cpu", c.tool_overrides))
+
+
+def test_deterministic_and_index_dependent(task):
+    a = make_configuration(task, "train", 3, seed=5)
+    b = make_configuration(task, "train", 3, seed=5)
+    assert np.array_equal(a.init_particles, b.init_particles)
+    assert np.array_equal(a.goal_particles, b.goal_particles)
+    assert a.stage == b.stage and a.tool_overrides.keys() == b.tool_overrides.keys()
+    for k in a.tool_overrides:
+        assert np.array_equal(a.tool_overrides[k], b.tool_overrides[k])
+    for other in (make_configuration(task, "train", 4, seed=5), make_configuration(task, "train", 3, seed=6)):
+        assert not (other.init_particles.shape == a.init_particles.shape
+                    and np.array_equal(other.init_particles, a.init_particles))
+
+
+def test_splits_disjoint(task):
+    def key(c):
+        return (c.init_particles.tobytes(), c.goal_particles.tobytes())
+    seen = {}
+    for split in SPLITS:
+        for i in range(4):
+            k = key(make_configuration(task, split, i))
+            assert k not in seen, f"{split}[{i}] equals {seen.get(k)}"
+            seen[k] = (split, i)
+    with pytest.raises(ValueError):
+        make_configuration(task, "test", split_size(task, "test"))
+    with pytest.raises(ValueError):
+        make_configuration(task, "holdout", 0)
+
+
+def test_capacity_error():
+    t = load_task("CutRearrange")
+    small = PROFILES["cpu"].__class__(name="small", max_particles=100)
+    with pytest.raises(ValueError, match="max_particles"):
+        make_configuration(t, "train", 0, profile=small)
+
+
+def test_eval_configurations_and_stages():
+    t = load_task("CutRearrange")
+    evs = eval_configurations(t, 3)
+    assert [c.split for c in evs] == ["test"] * 3 and all(c.stage.startswith("uncut->") for c in evs)
+    c = make_configuration(t, "train", 0)
+    assert len(c.init_particles) == len(c.goal_particles)  # the same dough, moved
+    gt = load_task("GatherTransport")
+    assert all(c.stage == "scatter->board_sphere" and c.num_stages == 2 for c in eval_configurations(gt, 2))
+    ls = load_task("LiftSpread")
+    assert all("rolling_pin" in c.tool_overrides for c in eval_configurations(ls, 2))
+
+
+def test_shapes_counts_and_seeding():
+    rng = np.random.default_rng(0)
+    s = shapes.sample_sphere(rng, (0.5, 0.2, 0.5), 0.05, density=1e6)
+    assert len(s) == round(shapes.sphere_volume(0.05) * 1e6)
+    assert np.all(np.linalg.norm(s - [0.5, 0.2, 0.5], axis=1) < 0.05)
+    b = shapes.sample_box(np.random.default_rng(1), (0.5, 0.1, 0.5), (0.2, 0.04, 0.1), n=300, method="uniform")
+    assert b.shape == (300, 3) and np.all(np.abs(b - [0.5, 0.1, 0.5]) < [0.1, 0.02, 0.05])
+    b2 = shapes.sample_box(np.random.default_rng(1), (0.5, 0.1, 0.5), (0.2, 0.04, 0.1), n=300, method="uniform")
+    assert np.array_equal(b, b2)
+    sc = shapes.sample_scatter(np.random.default_rng(2), (0.64, 0.05, 0.38), (0.76, 0.06, 0.62), y_min=0.049)
+    assert sc.shape == (2000, 3) and sc[:, 1].min() >= 0.049
+    d = shapes.sample_dome(np.random.default_rng(3), (0.7, 0.05, 0.5), 0.05, 0.03, n=500)
+    assert d.shape == (500, 3) and d[:, 1].min() > 0.05
+    r = shapes.rigid_transform(b, rotation=(np.cos(0.5), 0.0, np.sin(0.5), 0.0), translation=(0.1, 0, 0))
+    assert np.allclose(r.mean(0), b.mean(0) + [0.1, 0, 0])
+    assert np.allclose(np.linalg.norm(r - r.mean(0), axis=1), np.linalg.norm(b - b.mean(0), axis=1))
