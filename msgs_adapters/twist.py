@@ -8,13 +8,16 @@ matched by *name*, so layouts with zero-scale padding dimensions work too. Per m
 
 - ``rigid``: x, y, z = linear velocity, rx, ry, rz = angular velocity, about the simulator's
   axes (world axes of the sim frame).
-- ``gripper``: the same six in the tool's local frame (needs the tool's orientation); ``gap``
+- ``gripper``: as rigid, but rx, ry, rz are in the tool's local frame (needs the tool's
+  orientation), as in diffskill_ros.sim.kinematics (translation stays in sim axes); ``gap``
   comes from ``/tools/gripper/gap_velocity_cmds`` (m/s, positive opens), and because a positive
   simulator gap action *closes*, ``gap = -velocity * period / scale``.
 - ``rolling``: ``spin`` = angular velocity about the pin axis a (local z), ``yaw`` = angular
-  velocity about the vertical u (sim +y), ``dy`` = vertical velocity, ``slide`` = travel along
-  the rolling direction d minus the rolling-without-slip part, ``v.d - spin * radius``, with
-  ``d = normalize(a x u)`` (the direction a pin spinning positively about a rolls in).
+  velocity about the vertical u (sim +y) *with the simulator's sign*: a positive yaw action
+  turns the pin by -yaw about +u (diffskill_ros.sim.kinematics), so ``yaw = -w.u``; ``dy`` =
+  vertical velocity; ``slide`` = travel along the rolling direction d minus the
+  rolling-without-slip part, ``v.d - spin * radius``, with ``d = normalize(a x u)`` (the
+  direction a pin spinning positively about a rolls in).
 
 A zero-scale dimension maps to 0 (no motion). The inverse (:func:`action_to_twist`) is exact for
 the dimensions with non-zero scale.
@@ -99,11 +102,11 @@ def twist_to_action(msg: Any, tool: Any, period: float, quat: np.ndarray | None 
         rates = dict(zip(("x", "y", "z", "rx", "ry", "rz"), (*v, *w)))
     elif tool.motion == "gripper":
         R = quat_to_matrix(_need_quat(tool, quat))
-        rates = dict(zip(("x", "y", "z", "rx", "ry", "rz"), (*(R.T @ v), *(R.T @ w))))
+        rates = dict(zip(("x", "y", "z", "rx", "ry", "rz"), (*v, *(R.T @ w))))
     elif tool.motion == "rolling":
         a, d = rolling_axes(_need_quat(tool, quat))
         spin = float(w @ a)
-        rates = {"spin": spin, "yaw": float(w @ _UP), "dy": float(v @ _UP),
+        rates = {"spin": spin, "yaw": -float(w @ _UP), "dy": float(v @ _UP),
                  "slide": float(v @ d) - spin * _radius(tool)}
     else:
         raise AdapterError(f"tool {tool.name} is {tool.motion}; it takes no commands")
@@ -138,11 +141,11 @@ def action_to_twist(action: np.ndarray, tool: Any, period: float, quat: np.ndarr
         w = np.array([g("rx", 0.0), g("ry", 0.0), g("rz", 0.0)])
         if tool.motion == "gripper":
             R = quat_to_matrix(_need_quat(tool, quat))
-            v, w = R @ v, R @ w
+            w = R @ w
     elif tool.motion == "rolling":
         ax, d = rolling_axes(_need_quat(tool, quat))
         spin = g("spin", 0.0)
-        w = spin * ax + g("yaw", 0.0) * _UP
+        w = spin * ax - g("yaw", 0.0) * _UP
         v = (g("slide", 0.0) + spin * _radius(tool)) * d + g("dy", 0.0) * _UP
     else:
         raise AdapterError(f"tool {tool.name} is {tool.motion}; it takes no commands")

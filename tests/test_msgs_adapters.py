@@ -212,8 +212,8 @@ def test_rolling_pin_pure_rolling_has_no_slide():
     w_world = ma.sim_to_world_points(omega * axis)
     a = ma.twist_to_action(_twist(v_world, w_world), pin, 0.05, q)
     np.testing.assert_allclose(a, [omega * 0.05 / 0.7, 0, 0, 0], atol=1e-12)
-    a = ma.twist_to_action(_twist([0, 0, 0.05], [0, 0, 0.05]), pin, 0.05, q)  # up and yaw (world z)
-    np.testing.assert_allclose(a, [0, 0.5, 0.5, 0], atol=1e-12)
+    a = ma.twist_to_action(_twist([0, 0, 0.05], [0, 0, 0.05]), pin, 0.05, q)  # up, and turning about world z
+    np.testing.assert_allclose(a, [0, -0.5, 0.5, 0], atol=1e-12)  # positive sim yaw turns about -up
     with pytest.raises(ma.AdapterError, match="orientation"):
         ma.twist_to_action(_twist([0, 0, 0], [0, 0, 0]), pin, 0.05)
 
@@ -227,8 +227,9 @@ def test_gripper_gap_sign_and_local_frame():
     with pytest.raises(ma.AdapterError, match="no 'gap'"):
         ma.gap_velocity_to_action(0.0, LIFT.tool("spatula"), 0.05)
     q90 = np.array([math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0])  # local x = sim -z = world +y
-    a = ma.twist_to_action(_twist([0, 0.1, 0], [0, 0, 0]), GRIPPER, 0.05, q90)
-    np.testing.assert_allclose(a[:3], [0.5, 0, 0], atol=1e-12)
+    a = ma.twist_to_action(_twist([0, 0.1, 0], [0, 1.0, 0]), GRIPPER, 0.05, q90)
+    np.testing.assert_allclose(a[:3], [0, 0, -0.5], atol=1e-12)  # translation in sim axes
+    np.testing.assert_allclose(a[3:6], [1.0, 0, 0], atol=1e-12)  # rotation in local axes
 
 
 def test_plan_round_trip():
@@ -261,3 +262,34 @@ def test_stamps_and_diagnostics():
 
 def test_no_ros_graph_needed():
     assert "rclpy" not in sys.modules or not __import__("rclpy").ok()
+
+
+def _rotvec(q: np.ndarray) -> np.ndarray:
+    q = q if q[0] >= 0 else -q
+    angle = 2.0 * math.atan2(np.linalg.norm(q[1:]), q[0])
+    n = np.linalg.norm(q[1:])
+    return np.zeros(3) if n < 1e-15 else q[1:] / n * angle
+
+
+@pytest.mark.parametrize("tool_name,action", [
+    ("spatula", [0.3, -0.5, 0.0, 0.0, 0.0, 0.7]),
+    ("rolling_pin", [0.4, 0.0, -0.3, 0.2]),      # spin + dy + slide
+    ("rolling_pin", [0.0, 0.6, 0.5, -0.4]),      # yaw + dy + slide
+    ("gripper", [0.2, -0.1, 0.3, 0.4, -0.2, 0.3, 0.0]),
+])
+def test_twist_matches_simulator_kinematics(tool_name, action):
+    """The twist that the simulator's own kinematics produce for an action maps back to it."""
+    torch = pytest.importorskip("torch")
+    kin = pytest.importorskip("diffskill_ros.sim.kinematics")
+    tool = GRIPPER if tool_name == "gripper" else LIFT.tool(tool_name)
+    period = 0.05
+    q0 = np.array([math.cos(0.2), 0.0, math.sin(0.2), 0.0])
+    p0 = np.array([0.45, 0.3, 0.5])
+    t = lambda x: torch.tensor(x, dtype=torch.float64)
+    pos, quat, _ = kin.tool_substep_poses(tool, t(p0), t(q0), t([0.05]), t(action), 4)
+    p1, q1 = pos[-1].numpy(), quat[-1].numpy()
+    v_sim = (p1 - p0) / period
+    dq = ma.quat_multiply(q1, q0 * np.array([1.0, -1.0, -1.0, -1.0]))
+    w_sim = _rotvec(dq) / period
+    msg = _twist(ma.sim_to_world_points(v_sim), ma.sim_to_world_points(w_sim))
+    np.testing.assert_allclose(ma.twist_to_action(msg, tool, period, q0), action, atol=1e-9)
