@@ -30,17 +30,25 @@ def stop_probe(node: Node) -> None:
     rclpy.try_shutdown()
 
 
-def spin_until_stable(node: Node, query: Callable[[], Any], max_time: float, settle: float = 0.5) -> Any:
+def other_nodes(node: Node) -> list[str]:
+    """Names of the nodes in the graph other than ``node`` itself."""
+    me = node.get_name()
+    return [n for n in node.get_node_names() if n != me]
+
+
+def spin_until_stable(node: Node, query: Callable[[], Any], max_time: float, settle: float = 0.7) -> Any:
     """Spin ``node`` until ``query()`` is non-empty and unchanged for ``settle`` s, or ``max_time``.
 
     Discovery is asynchronous (there is no ros2 daemon), so graph answers need a short wait.
+    Settling only starts once another node has been discovered (our own node's topics alone
+    would otherwise look like a stable answer).
     """
     t0 = time.monotonic()
     last, since = query(), time.monotonic()
     while time.monotonic() - t0 < max_time:
         rclpy.spin_once(node, timeout_sec=0.05)
         cur = query()
-        if cur != last:
+        if cur != last or not other_nodes(node):
             last, since = cur, time.monotonic()
         elif cur and time.monotonic() - since >= settle:
             break

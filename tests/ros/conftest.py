@@ -58,3 +58,11 @@ def probe(ros_domain):
     p = Probe()
     yield p
     p.close()
+
+
+@pytest.fixture(scope="module")
+def module_probe(module_ros_domain):
+    """A ``Probe`` node in the module's domain."""
+    p = Probe()
+    yield p
+    p.close()

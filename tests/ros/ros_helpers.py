@@ -27,7 +27,7 @@ import pytest
 try:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 except ImportError:  # pragma: no cover - without the 'ros' extra
     rclpy = None
 
@@ -183,8 +183,8 @@ class Probe:
     @staticmethod
     def qos(kind: str) -> QoSProfile:
         """'sensor' (best effort), 'default' (reliable, depth 10) or 'latched' (transient local)."""
-        if kind == "sensor":
-            return qos_profile_sensor_data
+        if kind == "sensor":  # a fresh copy of qos_profile_sensor_data
+            return QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
         if kind == "latched":
             return QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         return QoSProfile(depth=10)
@@ -199,9 +199,11 @@ class Probe:
         self.node.create_subscription(cls, topic, cb, self.qos(qos))
         return got
 
-    def publisher(self, cls: Any, topic: str, qos: str = "default", timeout: float = 20.0):
+    def publisher(self, cls: Any, topic: str, qos: str = "default", timeout: float = 20.0, depth: int = 10):
         """A publisher, returned once at least one subscriber has matched."""
-        pub = self.node.create_publisher(cls, topic, self.qos(qos))
+        profile = self.qos(qos)
+        profile.depth = depth
+        pub = self.node.create_publisher(cls, topic, profile)
         self.spin_until(lambda: pub.get_subscription_count() > 0, timeout, f"a subscriber on {topic}")
         return pub
 
@@ -222,3 +224,19 @@ class Probe:
 def python_cmd(*args: str) -> list[str]:
     """``[sys.executable, *args]``: the venv interpreter (its bootstrap re-exec keeps the env)."""
     return [sys.executable, *args]
+
+
+def sim_cmd(*params: str, ns: str | None = None) -> list[str]:
+    """Command line of a small, fast sim_node: tiny profile plus ``k:=v`` parameters."""
+    cmd = python_cmd("-m", "sim_node", "--ros-args", "-p", "profile:=tiny")
+    for p in params:
+        cmd += ["-p", p]
+    if ns:
+        cmd += ["-r", f"__ns:={ns}"]
+    return cmd
+
+
+#: sim_node's log line once it publishes (after the kernels compiled).
+SIM_READY = r"sim_node ready"
+#: Start-up budget of a sim_node (Taichi compiles its kernels on the first start).
+SIM_START_TIMEOUT = 120.0

@@ -1,0 +1,177 @@
+"""sim_node in realtime mode as a real process: streams, commands, services, introspection, fuzzing."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, TwistStamped
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
+from std_srvs.srv import Trigger
+
+import msgs_adapters as ma
+from ros_helpers import SIM_READY, SIM_START_TIMEOUT, Proc, python_cmd, sim_cmd
+
+COLOR = "/camera/camera/color/image_raw"
+DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
+CONTRACT_TOPICS = [COLOR, DEPTH, "/camera/camera/color/camera_info", "/camera/camera/aligned_depth_to_color/camera_info",
+                   "/tools/spatula/pose", "/tools/rolling_pin/pose", "/tools/spatula/delta_twist_cmds",
+                   "/tools/rolling_pin/delta_twist_cmds", "/joint_states", "/dough/points", "/goal/color/image_raw",
+                   "/goal/aligned_depth_to_color/image_raw", "/clock", "/diagnostics"]
+W, H = 48, 40  # a non-default size checks the image-size parameters
+
+
+@pytest.fixture(scope="module")
+def sim(module_ros_domain, module_probe, tmp_path_factory):
+    proc = Proc(sim_cmd(f"image_width:={W}", f"image_height:={H}", "command_timeout:=0.2"),
+                tmp_path_factory.mktemp("sim") / "sim_node.log")
+    try:
+        proc.wait_for_output(SIM_READY, SIM_START_TIMEOUT)
+        module_probe.wait_for_publishers(COLOR)
+        yield proc
+    finally:
+        proc.stop()
+
+
+def _latest_pose(msgs: list) -> np.ndarray:
+    p = msgs[-1].pose.position
+    return np.array([p.x, p.y, p.z])
+
+
+def test_images_and_camera_info_share_stamps(sim, module_probe):
+    probe = module_probe
+    streams = {name: probe.collect(cls, topic) for name, cls, topic in [
+        ("color", Image, COLOR), ("depth", Image, DEPTH),
+        ("color_info", CameraInfo, "/camera/camera/color/camera_info"),
+        ("depth_info", CameraInfo, "/camera/camera/aligned_depth_to_color/camera_info"),
+        ("points", PointCloud2, "/dough/points"), ("joints", JointState, "/joint_states")]}
+    clock = probe.collect(Clock, "/clock", qos="default")
+    goal = probe.collect(Image, "/goal/color/image_raw", qos="latched")
+
+    def common():
+        stamps = [{ma.time_to_nanoseconds(m.header.stamp) for m in streams[k]} for k in ("color", "depth", "color_info", "depth_info")]
+        return set.intersection(*stamps)
+    probe.spin_until(lambda: len(common()) >= 5 and goal, 20.0, "5 complete frames and the latched goal")
+    c, d, ci = streams["color"][-1], streams["depth"][-1], streams["color_info"][-1]
+    assert (c.encoding, d.encoding) == ("rgb8", "32FC1")
+    assert (c.width, c.height, d.width, d.height, ci.width, ci.height) == (W, H) * 3
+    assert {m.header.frame_id for m in (c, d, ci, streams["depth_info"][-1])} == {"camera_color_optical_frame"}
+    assert ma.image_to_numpy(c).shape == (H, W, 3)
+    depth = ma.depth_image_to_metres(d)
+    assert np.isfinite(depth).any() and (depth[np.isfinite(depth)] > 0).all()
+    K, w, h = ma.camera_info_to_intrinsics(ci)
+    assert (w, h) == (W, H) and K[0, 2] == pytest.approx(W / 2, abs=1.0)
+    stamps = sorted(common())
+    assert all((b - a) % 50_000_000 == 0 for a, b in zip(stamps, stamps[1:]))  # one period per step
+    assert clock and max(ma.time_to_nanoseconds(m.clock) for m in clock) >= stamps[-1] - 50_000_000
+    pts = ma.pointcloud2_to_points(streams["points"][-1])
+    assert pts.shape[0] > 0 and np.isfinite(pts).all() and streams["points"][-1].header.frame_id == "world"
+    assert list(streams["joints"][-1].name) == ["rolling_pin_spin"]
+    assert (goal[0].width, goal[0].height, goal[0].encoding) == (W, H, "rgb8")
+
+
+def test_twist_moves_only_the_commanded_tool_and_times_out(sim, module_probe):
+    probe = module_probe
+    spatula = probe.collect(PoseStamped, "/tools/spatula/pose", keep=50)
+    pin = probe.collect(PoseStamped, "/tools/rolling_pin/pose", keep=50)
+    probe.spin_until(lambda: spatula and pin, 10.0, "tool poses")
+    s0, p0 = _latest_pose(spatula), _latest_pose(pin)
+    assert spatula[-1].header.frame_id == "world"
+    pub = probe.publisher(TwistStamped, "/tools/spatula/delta_twist_cmds")
+    cmd = TwistStamped()
+    cmd.header.frame_id = "world"
+    cmd.twist.linear.z = 0.1  # world up; 0.5 of the spatula's per-step scale at 20 Hz
+    t_end, moved = time.monotonic() + 15.0, False
+    while time.monotonic() < t_end and not moved:
+        pub.publish(cmd)
+        probe.spin_for(0.05)
+        moved = _latest_pose(spatula)[2] - s0[2] > 0.02
+    assert moved, f"spatula did not rise: {s0} -> {_latest_pose(spatula)}"
+    np.testing.assert_array_equal(_latest_pose(pin), p0)  # the other tool did not move
+    # Silence for longer than the timeout: the spatula stops.
+    probe.spin_for(0.6)
+    held = _latest_pose(spatula)
+    probe.spin_for(0.5)
+    np.testing.assert_array_equal(_latest_pose(spatula), held)
+    resp = probe.call(Trigger, "/sim/reset_tools")
+    assert resp.success
+    probe.spin_until(lambda: np.allclose(_latest_pose(spatula), s0, atol=1e-9), 10.0, "spatula back at start")
+
+
+def test_services(sim, module_probe):
+    resp = module_probe.call(Trigger, "/sim/step")
+    assert not resp.success and "realtime" in resp.message
+    resp = module_probe.call(Trigger, "/sim/reset")
+    assert resp.success and "episode LiftSpread train[0]" in resp.message
+
+
+def test_introspection_lists_and_echoes_the_sim(sim):
+    run = lambda *a: subprocess.run(python_cmd("-m", *a), capture_output=True, text=True, timeout=60)
+    out = run("diffskill_ros.topic", "list")
+    missing = set(CONTRACT_TOPICS) - set(out.stdout.splitlines())
+    assert not missing, out.stdout
+    out = run("diffskill_ros.topic", "echo", "/camera/camera/color/camera_info", "--once")
+    assert "distortion_model: plumb_bob" in out.stdout and f"width: {W}" in out.stdout
+    out = run("diffskill_ros.topic", "echo", "/goal/color/image_raw", "--once", "--no-arr")  # latched
+    assert "encoding: rgb8" in out.stdout
+    out = run("diffskill_ros.topic", "info", COLOR)
+    assert "Publisher count: 1" in out.stdout
+    out = run("diffskill_ros.node", "list")
+    assert "/sim_node" in out.stdout.splitlines()
+
+
+def _bad_twists():
+    values = [math.nan, math.inf, -math.inf, 1e30, -1e9, 500.0]
+    frames = ["world", "", "map", "camera_color_optical_frame", "wörld" * 50]
+    i = 0
+    while True:
+        m = TwistStamped()
+        v = values[i % len(values)]
+        m.header.frame_id = frames[(i // len(values)) % len(frames)]
+        if m.header.frame_id != "world":
+            v = 0.01 if i % 2 else v  # wrong frame, otherwise fine
+        setattr(m.twist.linear if i % 3 else m.twist.angular, "xyz"[i % 3], v)
+        yield m
+        i += 1
+
+
+def test_fuzzing_commands_leaves_the_node_alive_and_publishing(sim, module_probe):
+    probe = module_probe
+    diags = probe.collect(DiagnosticArray, "/diagnostics", qos="default")
+    pubs = [probe.publisher(TwistStamped, f"/tools/{t}/delta_twist_cmds", depth=100) for t in ("spatula", "rolling_pin")]
+    gen, sent = _bad_twists(), 0
+    for i in range(1200):
+        pubs[i % 2].publish(next(gen))
+        sent += 1
+        if i % 10 == 0:  # pace the burst a little: command subscriptions keep the last 10
+            probe.spin_for(0.02)
+
+    def rejected():
+        for arr in reversed(diags):
+            for st in arr.status:
+                if st.name == "sim_node: commands":
+                    return int({kv.key: kv.value for kv in st.values}.get("rejected_total", 0))
+        return 0
+    try:
+        probe.spin_until(lambda: rejected() >= 0.8 * sent, 20.0, f">= 80% of {sent} rejections on /diagnostics")
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}; got {rejected()}") from None
+    assert sim.popen.poll() is None
+    images = probe.collect(Image, COLOR)
+    probe.spin_for(3.0)
+    assert sim.popen.poll() is None, sim.text()
+    assert len(images) >= 30, f"only {len(images)} images in 3 s after fuzzing"  # >= 10 Hz on a loaded machine
+    assert "rejected command for" in sim.text()  # throttled warnings were logged
+    assert sim.text().count("rejected command for") < 100  # ... and throttled
+
+
+def test_invalid_parameters_are_refused(ros_domain):
+    for bad in ("mode:=bogus", "control_rate:=fast", "task:=NoSuchTask"):
+        out = subprocess.run(sim_cmd(bad), capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2, (bad, out.stdout, out.stderr)
+        assert "sim_node:" in out.stderr
