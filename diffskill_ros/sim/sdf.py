@@ -11,7 +11,9 @@ which is two (one box per finger). Collider kinds and their 4-float ``size`` (lo
 Poses are position (3) + unit quaternion (w, x, y, z); ``world = R(q) local + pos``.
 """
 
-from __future__ import annotations
+
+
+import math
 
 import numpy as np
 import taichi as ti
@@ -123,3 +125,55 @@ def sdf_numpy(kind: int, size, pos, quat, x: np.ndarray) -> np.ndarray:
     box = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
     wedge = np.abs(p[:, 0]) * np.cos(size[3]) - (p[:, 1] + size[1]) * np.sin(size[3])
     return np.maximum(box, wedge)
+
+
+# ---------------------------------------------------------------- static dispatch + analytic normals
+# The physics kernels know each collider's kind at compile time. Dispatching statically and using
+# analytic normals (instead of 6 extra SDF evaluations) keeps the autodiff of the grid update
+# small: it compiled in 140 s with runtime dispatch + central differences, a few s this way.
+
+@ti.func
+def _sgn(v):
+    return ti.select(v >= 0, 1.0, -1.0)
+
+
+@ti.func
+def _box_sdf_normal(p, h):
+    q = ti.abs(p) - h
+    qmax = ti.max(q[0], ti.max(q[1], q[2]))
+    outside = ti.max(q, 0.0)
+    d = outside.norm(1e-20) + ti.min(qmax, 0.0)
+    n = ti.Vector([0.0, 0.0, 0.0])
+    if qmax > 0:
+        n = ti.Vector([_sgn(p[0]), _sgn(p[1]), _sgn(p[2])]) * outside / outside.norm(1e-20)
+    elif q[0] >= q[1] and q[0] >= q[2]:
+        n[0] = _sgn(p[0])
+    elif q[1] >= q[2]:
+        n[1] = _sgn(p[1])
+    else:
+        n[2] = _sgn(p[2])
+    return d, n
+
+
+@ti.func
+def sdf_normal_static(kind: ti.template(), size: ti.template(), p):
+    """(SDF, outward unit normal) at local point p for a compile-time kind and size."""
+    d = 0.0
+    n = ti.Vector([0.0, 0.0, 0.0])
+    if ti.static(kind == BOX):
+        d, n = _box_sdf_normal(p, ti.Vector([size[0], size[1], size[2]]))
+    elif ti.static(kind == CAPSULE):
+        z = ti.min(ti.max(p[2], -size[0]), size[0])
+        r = p - ti.Vector([0.0, 0.0, z])
+        rl = r.norm(1e-20)
+        d = rl - size[1]
+        n = r / rl
+    else:
+        db, nb = _box_sdf_normal(p, ti.Vector([size[0], size[1], size[2]]))
+        ca, sa = ti.static(math.cos(size[3]), math.sin(size[3]))
+        dw = ti.abs(p[0]) * ca - (p[1] + size[1]) * sa
+        d = ti.max(db, dw)
+        n = nb
+        if dw > db:
+            n = ti.Vector([_sgn(p[0]) * ca, -sa, 0.0])
+    return d, n

@@ -1,0 +1,570 @@
+"""3D MLS-MPM (APIC, quadratic B-splines) with fixed-corotated elasticity and von Mises plasticity.
+
+One :class:`MPMSolver` simulates one *action step* of S substeps on frame-indexed fields
+(``x[s, p]`` for s = 0..S). The differentiable path keeps only the action-step checkpoints
+outside (in torch, see ``differentiable.py``) and recomputes the S substeps in backward:
+memory O(T), not O(T x S).
+
+Per substep (forward):  F_tmp -> SVD -> plasticity + stress -> P2G -> grid update (gravity,
+tool contact, floor, walls) -> G2P + advection.
+
+Gradients: Taichi autodiff for the pointwise kernels (F_tmp, plasticity/stress, grid update);
+hand-written adjoints for the 27-node stencils (P2G, G2P) and the SVD. Unrolled stencils under
+Taichi autodiff take minutes to compile, and runtime-loop stencils give wrong gradients in
+Taichi 1.7.4; our adjoints are gathers (no atomics) except G2P's grid scatter.
+
+Units: metres, seconds, simulator frame (y up). ``p_mass = density * p_vol``.
+"""
+
+
+
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from diffskill_ros.config import PhysicsConfig, Resolution
+from diffskill_ros.sim.backend import init_taichi, real_dtype
+from diffskill_ros.sim.sdf import quat_rotate, quat_rotate_inv, sdf_normal_static
+
+
+class SimulationDiverged(RuntimeError):
+    """Particles became non-finite or ran away; the episode must be reset."""
+
+
+@dataclass(frozen=True)
+class ColliderParams:
+    """Static parameters of one collider: kind (BOX/CAPSULE/KNIFE), size (4 floats), friction."""
+
+    kind: int
+    size: tuple[float, float, float, float]
+    friction: float
+
+
+@ti.func
+def _bspline(fx):
+    """Quadratic B-spline weights (3 nodes per axis) and their derivatives, fx in cell units."""
+    w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
+    dw = [fx - 1.5, -2.0 * (fx - 1.0), fx - 0.5]
+    return w, dw
+
+
+@ti.data_oriented
+class MPMSolver:
+    """Fields and kernels for one action step of S substeps.
+
+    Args:
+        res: derived resolution (dx, dt, substeps, grid origin/shape, p_vol).
+        physics: task physics (material, gravity, floor, softness).
+        colliders: static parameters of each collider, in pose-array order.
+        capacity: particle capacity; ``load`` of more particles raises ValueError.
+        serial: run every loop on one thread (no dispatch overhead); False for large scenes/GPUs.
+    """
+
+    def __init__(self, res: Resolution, physics: PhysicsConfig, colliders: list[ColliderParams], capacity: int,
+                 serial: bool = True):
+        init_taichi()
+        self.res, self.physics, self.capacity = res, physics, int(capacity)
+        self.S = res.substeps
+        #: Frame that holds the env's persistent state; frames 0..S are the substep tape that
+        #: differentiable rollouts overwrite freely.
+        self.HOME = self.S + 1
+        self.K = len(colliders)
+        self.colliders = list(colliders)
+        self.n = 0
+        # Taichi's CPU thread-pool dispatch costs ~70-90 us per parallel loop here, more than a
+        # whole loop over a few thousand particles; serial kernels win at the CPU profile's sizes.
+        self._serial = bool(serial)
+        real = real_dtype()
+        self.real = real
+        S, cap, K = self.S, self.capacity, max(1, self.K)
+        gshape = res.grid_shape
+        mat = physics.material
+        # Compile-time constants (Python floats baked into the kernels).
+        self._dx, self._inv_dx, self._dt = res.dx, 1.0 / res.dx, res.dt
+        self._p_vol = res.p_vol
+        self._p_mass = mat.density * res.p_vol
+        self._mu, self._lam, self._yield = mat.mu, mat.lam, mat.yield_stress
+        self._min_sig = mat.min_singular_value
+        self._gravity = physics.effective_gravity
+        self._ground_mu = physics.ground_friction
+        self._floor = physics.floor_height
+        self._margin = physics.wall_margin
+        self._softness = physics.contact_softness
+        self._origin = res.grid_origin
+        self._shape = gshape
+        self._hi = tuple(o + (n - 1) * res.dx for o, n in zip(res.grid_origin, gshape))
+        # Particles stay where their whole 3x3x3 stencil is on the grid: index space [1, n-2].
+        lo_clamp = [o + res.dx for o in res.grid_origin]
+        lo_clamp[1] = max(lo_clamp[1], physics.particle_lower_bound_cells * res.dx)
+        self._lo_clamp = tuple(lo_clamp)
+        self._hi_clamp = tuple(o + (n - 2) * res.dx - 1e-6 for o, n in zip(res.grid_origin, gshape))
+
+        vec, mat3 = ti.Vector.field, ti.Matrix.field
+        self.x = vec(3, real, shape=(S + 2, cap), needs_grad=True)      # positions, m
+        self.v = vec(3, real, shape=(S + 2, cap), needs_grad=True)      # velocities, m/s
+        self.C = mat3(3, 3, real, shape=(S + 2, cap), needs_grad=True)  # APIC affine velocity, 1/s
+        self.F = mat3(3, 3, real, shape=(S + 2, cap), needs_grad=True)  # deformation gradient
+        self.F_tmp = mat3(3, 3, real, shape=(S, cap), needs_grad=True)  # trial F
+        self.U = mat3(3, 3, real, shape=(S, cap), needs_grad=True)
+        self.V = mat3(3, 3, real, shape=(S, cap), needs_grad=True)
+        self.sig = vec(3, real, shape=(S, cap), needs_grad=True)
+        self.affine = mat3(3, 3, real, shape=(S, cap), needs_grad=True)  # stress + m C
+        self.grid_mv = vec(3, real, shape=(S,) + gshape, needs_grad=True)  # momentum
+        self.grid_m = ti.field(real, shape=(S,) + gshape, needs_grad=True)
+        self.grid_v = vec(3, real, shape=(S,) + gshape, needs_grad=True)   # updated velocity
+        self.col_pos = vec(3, real, shape=(S + 1, K), needs_grad=True)
+        self.col_quat = vec(4, real, shape=(S + 1, K), needs_grad=True)
+        self.col_size = vec(4, real, shape=K)
+        self.col_kind = ti.field(ti.i32, shape=K)
+        self.col_mu = ti.field(real, shape=K)
+        self.diag = ti.field(real, shape=2)  # [non-finite count, max speed]
+        for i, c in enumerate(colliders):
+            self.col_kind[i] = c.kind
+            self.col_size[i] = c.size
+            self.col_mu[i] = c.friction
+
+    # ------------------------------------------------------------------ host I/O
+
+    def load(self, x: np.ndarray, v: np.ndarray | None = None, C: np.ndarray | None = None,
+             F: np.ndarray | None = None, frame: int = 0) -> None:
+        """Set the particle state at ``frame``; missing v, C default to 0 and F to I."""
+        n = x.shape[0]
+        if n > self.capacity:
+            raise ValueError(f"{n} particles exceed the simulator capacity {self.capacity}")
+        self.n = n
+        npdt = np.float64 if self.real == ti.f64 else np.float32
+        full = lambda a, shape: np.ascontiguousarray(np.concatenate([a, np.zeros((self.capacity - n,) + shape)]).astype(npdt))  # noqa: E731
+        eye = np.broadcast_to(np.eye(3), (n, 3, 3))
+        self._load_frame(frame, full(x, (3,)), full(np.zeros((n, 3)) if v is None else v, (3,)),
+                         full(np.zeros((n, 3, 3)) if C is None else C, (3, 3)),
+                         full(eye if F is None else F, (3, 3)))
+
+    @ti.kernel
+    def _load_frame(self, f: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(), C: ti.types.ndarray(),
+                    F: ti.types.ndarray()):
+        ti.loop_config(serialize=self._serial)
+        for p in range(self.capacity):
+            for i in ti.static(range(3)):
+                self.x[f, p][i] = x[p, i]
+                self.v[f, p][i] = v[p, i]
+                for j in ti.static(range(3)):
+                    self.C[f, p][i, j] = C[p, i, j]
+                    self.F[f, p][i, j] = F[p, i, j]
+
+    @ti.kernel
+    def _read_frame(self, f: ti.i32, n: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(),
+                    C: ti.types.ndarray(), F: ti.types.ndarray()):
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            for i in ti.static(range(3)):
+                x[p, i] = self.x[f, p][i]
+                v[p, i] = self.v[f, p][i]
+                for j in ti.static(range(3)):
+                    C[p, i, j] = self.C[f, p][i, j]
+                    F[p, i, j] = self.F[f, p][i, j]
+
+    @ti.kernel
+    def _write_frame(self, f: ti.i32, n: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(),
+                     C: ti.types.ndarray(), F: ti.types.ndarray()):
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            for i in ti.static(range(3)):
+                self.x[f, p][i] = x[p, i]
+                self.v[f, p][i] = v[p, i]
+                for j in ti.static(range(3)):
+                    self.C[f, p][i, j] = C[p, i, j]
+                    self.F[f, p][i, j] = F[p, i, j]
+
+    @ti.kernel
+    def _read_grad(self, f: ti.i32, n: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(),
+                   C: ti.types.ndarray(), F: ti.types.ndarray()):
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            for i in ti.static(range(3)):
+                x[p, i] = self.x.grad[f, p][i]
+                v[p, i] = self.v.grad[f, p][i]
+                for j in ti.static(range(3)):
+                    C[p, i, j] = self.C.grad[f, p][i, j]
+                    F[p, i, j] = self.F.grad[f, p][i, j]
+
+    @ti.kernel
+    def _write_grad(self, f: ti.i32, n: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(),
+                    C: ti.types.ndarray(), F: ti.types.ndarray()):
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            for i in ti.static(range(3)):
+                self.x.grad[f, p][i] = x[p, i]
+                self.v.grad[f, p][i] = v[p, i]
+                for j in ti.static(range(3)):
+                    self.C.grad[f, p][i, j] = C[p, i, j]
+                    self.F.grad[f, p][i, j] = F[p, i, j]
+
+    def _buffers(self, like=None):
+        n = self.n
+        npdt = np.float64 if self.real == ti.f64 else np.float32
+        return (np.empty((n, 3), npdt), np.empty((n, 3), npdt), np.empty((n, 3, 3), npdt), np.empty((n, 3, 3), npdt))
+
+    def read_frame(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(x (n,3), v (n,3), C (n,3,3), F (n,3,3)) at ``frame`` as fresh numpy arrays."""
+        bufs = self._buffers()
+        self._read_frame(frame, self.n, *bufs)
+        return bufs
+
+    def write_frame(self, frame: int, x, v, C, F) -> None:
+        """Set the state of the current n particles at ``frame`` (numpy arrays or CPU tensors)."""
+        self._write_frame(frame, self.n, *(np.ascontiguousarray(a) for a in (x, v, C, F)))
+
+    def read_grad(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Gradients of x, v, C, F at ``frame``."""
+        bufs = self._buffers()
+        self._read_grad(frame, self.n, *bufs)
+        return bufs
+
+    def write_grad(self, frame: int, gx, gv, gC, gF) -> None:
+        """Seed the gradients of x, v, C, F at ``frame``."""
+        self._write_grad(frame, self.n, *(np.ascontiguousarray(a) for a in (gx, gv, gC, gF)))
+
+    def collider_grads(self) -> tuple[np.ndarray, np.ndarray]:
+        """Gradients w.r.t. collider poses: pos (S+1, K, 3), quat (S+1, K, 4)."""
+        return self.col_pos.grad.to_numpy()[:, : self.K], self.col_quat.grad.to_numpy()[:, : self.K]
+
+    def read(self, frame: int) -> dict[str, np.ndarray]:
+        """Particle state at ``frame`` as numpy arrays x (n,3), v (n,3), C (n,3,3), F (n,3,3)."""
+        n = self.n
+        return {k: getattr(self, k).to_numpy()[frame, :n] for k in ("x", "v", "C", "F")}
+
+    def set_collider_poses(self, pos: np.ndarray, quat: np.ndarray) -> None:
+        """Collider poses for substeps 0..S: pos (S+1, K, 3), quat (S+1, K, 4) (w, x, y, z)."""
+        if self.K == 0:
+            return
+        npdt = np.float64 if self.real == ti.f64 else np.float32
+        self.col_pos.from_numpy(np.ascontiguousarray(pos, dtype=npdt))
+        self.col_quat.from_numpy(np.ascontiguousarray(quat, dtype=npdt))
+
+    @ti.kernel
+    def copy_frame(self, src: ti.i32, dst: ti.i32, n: ti.i32):
+        """Copy the particle state of frame ``src`` to frame ``dst`` (start the next action step)."""
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            self.x[dst, p] = self.x[src, p]
+            self.v[dst, p] = self.v[src, p]
+            self.C[dst, p] = self.C[src, p]
+            self.F[dst, p] = self.F[src, p]
+
+    # ------------------------------------------------------------------ forward kernels
+
+    @ti.kernel
+    def compute_F_tmp(self, s: ti.i32, n: ti.i32):
+        """F_tmp = (I + dt C) F."""
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            self.F_tmp[s, p] = (ti.Matrix.identity(self.real, 3) + self._dt * self.C[s, p]) @ self.F[s, p]
+
+    @ti.kernel
+    def svd(self, s: ti.i32, n: ti.i32):
+        """F_tmp = U diag(sig) V^T (forward only; its adjoint is :meth:`svd_grad`)."""
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            U, S, V = ti.svd(self.F_tmp[s, p], self.real)
+            self.U[s, p] = U
+            self.V[s, p] = V
+            self.sig[s, p] = ti.Vector([S[0, 0], S[1, 1], S[2, 2]])
+
+    @ti.kernel
+    def plasticity_stress(self, s: ti.i32, n: ti.i32):
+        """Von Mises return mapping on Hencky strain, then fixed-corotated Kirchhoff stress.
+
+        eps = log(max(sig, min_sig)); eps_hat = eps - mean(eps); dgamma = |eps_hat| - tau_Y/(2 mu);
+        if dgamma > 0, eps -= dgamma * eps_hat / |eps_hat|. F_new = U diag(exp eps) V^T.
+        tau = 2 mu (F - R) F^T + lam J (J - 1) I with R = U V^T; the P2G affine term is
+        -dt p_vol 4/dx^2 tau + p_mass C.
+        """
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            sig = self.sig[s, p]
+            eps = ti.log(ti.max(sig, self._min_sig))
+            eps_hat = eps - (eps[0] + eps[1] + eps[2]) / 3.0
+            nrm = eps_hat.norm(1e-20)
+            # Branch-free return mapping (autodiff-friendly): shrink the deviator by max(dgamma, 0).
+            dgamma = nrm - self._yield / (2.0 * self._mu)
+            sig_new = ti.exp(eps - (ti.max(dgamma, 0.0) / nrm) * eps_hat)
+            U = self.U[s, p]
+            V = self.V[s, p]
+            F_new = U @ ti.Matrix([[sig_new[0], 0.0, 0.0], [0.0, sig_new[1], 0.0], [0.0, 0.0, sig_new[2]]]) @ V.transpose()
+            self.F[s + 1, p] = F_new
+            R = U @ V.transpose()
+            J = sig_new[0] * sig_new[1] * sig_new[2]
+            tau = 2.0 * self._mu * (F_new - R) @ F_new.transpose() + \
+                ti.Matrix.identity(self.real, 3) * self._lam * J * (J - 1.0)
+            self.affine[s, p] = (-self._dt * self._p_vol * 4.0 * self._inv_dx * self._inv_dx) * tau + \
+                self._p_mass * self.C[s, p]
+
+    @ti.kernel
+    def clear_grid(self, s: ti.i32):
+        """Zero the grid of substep s."""
+        ti.loop_config(serialize=self._serial)
+        for I in ti.grouped(ti.ndrange(*self._shape)):
+            self.grid_mv[s, I] = ti.Vector([0.0, 0.0, 0.0])
+            self.grid_m[s, I] = 0.0
+
+    @ti.func
+    def _stencil(self, xp):
+        Xp = (xp - ti.Vector(self._origin)) * self._inv_dx
+        base = ti.cast(ti.floor(Xp - 0.5), ti.i32)
+        fx = Xp - ti.cast(base, self.real)
+        return base, fx
+
+    @ti.kernel
+    def p2g(self, s: ti.i32, n: ti.i32):
+        """Scatter mass and APIC momentum of substep s to the grid (27 nodes per particle)."""
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            base, fx = self._stencil(self.x[s, p])
+            w, _ = _bspline(fx)
+            mv = self._p_mass * self.v[s, p]
+            A = self.affine[s, p]
+            for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
+                off = ti.Vector([i, j, k])
+                dpos = (ti.cast(off, self.real) - fx) * self._dx
+                weight = w[i][0] * w[j][1] * w[k][2]
+                self.grid_mv[s, base + off] += weight * (mv + A @ dpos)
+                self.grid_m[s, base + off] += weight * self._p_mass
+
+    @ti.func
+    def _collide(self, s, c: ti.template(), xw, v):
+        kind = ti.static(self.colliders[c].kind)
+        size = ti.static(self.colliders[c].size)
+        mu = ti.static(self.colliders[c].friction)
+        pos1 = self.col_pos[s + 1, c]
+        q1 = self.col_quat[s + 1, c]
+        phi, n_local = sdf_normal_static(kind, size, quat_rotate_inv(q1, xw - pos1))
+        influence = ti.min(ti.exp(-phi * self._softness), 1.0)
+        out = v
+        active = 0
+        if phi <= 0:
+            active = 1
+        if ti.static(self._softness > 0):
+            if influence > 0.1:
+                active = 1
+        if active:
+            pos0 = self.col_pos[s, c]
+            q0 = self.col_quat[s, c]
+            # Rigid-motion velocity of the tool at this node over the substep.
+            local = quat_rotate_inv(q0, xw - pos0)
+            vc = (quat_rotate(q1, local) + pos1 - xw) / self._dt
+            nrm = quat_rotate(q1, n_local)
+            vr = v - vc
+            vn = vr.dot(nrm)
+            vt = vr - ti.min(vn, 0.0) * nrm
+            if vn < 0:
+                vt_norm = vt.norm(1e-20)
+                vt = vt * (ti.max(0.0, vt_norm + mu * vn) / vt_norm)
+            out = vc + (1.0 - influence) * vr + influence * vt
+        return out
+
+    @ti.kernel
+    def grid_op(self, s: ti.i32):
+        """Grid update: momentum -> velocity, gravity, tool contact, floor friction, slip walls."""
+        ti.loop_config(serialize=self._serial)
+        for I in ti.grouped(ti.ndrange(*self._shape)):
+            m = self.grid_m[s, I]
+            v_out = ti.Vector([0.0, 0.0, 0.0])
+            if m > 1e-12:
+                v = self.grid_mv[s, I] / m + self._dt * ti.Vector(self._gravity)
+                xw = ti.Vector(self._origin) + ti.cast(I, self.real) * self._dx
+                for c in ti.static(range(self.K)):
+                    v = self._collide(s, c, xw, v)
+                # Floor: Coulomb friction on the tangential velocity, no penetration.
+                if xw[1] < self._floor and v[1] < 0:
+                    if ti.static(self._ground_mu >= 10.0):
+                        v = ti.Vector([0.0, 0.0, 0.0])
+                    else:
+                        vn = v[1]
+                        vt = ti.Vector([v[0], 0.0, v[2]])
+                        vt_norm = vt.norm(1e-20)
+                        v = vt * (ti.max(0.0, vt_norm + self._ground_mu * vn) / vt_norm)
+                # Slip walls on the grid's x/z faces and top: zero the outward component.
+                for d in ti.static((0, 2)):
+                    if xw[d] < self._origin[d] + self._margin and v[d] < 0:
+                        v[d] = 0.0
+                    if xw[d] > self._hi[d] - self._margin and v[d] > 0:
+                        v[d] = 0.0
+                if xw[1] > self._hi[1] - self._margin and v[1] > 0:
+                    v[1] = 0.0
+                v_out = v
+            self.grid_v[s, I] = v_out
+
+    @ti.kernel
+    def g2p(self, s: ti.i32, n: ti.i32):
+        """Gather velocity and APIC C from the grid; advect; clamp to the grid interior."""
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            base, fx = self._stencil(self.x[s, p])
+            w, _ = _bspline(fx)
+            new_v = ti.Vector([0.0, 0.0, 0.0])
+            new_C = ti.Matrix.zero(self.real, 3, 3)
+            for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
+                off = ti.Vector([i, j, k])
+                dpos = ti.cast(off, self.real) - fx
+                g_v = self.grid_v[s, base + off]
+                weight = w[i][0] * w[j][1] * w[k][2]
+                new_v += weight * g_v
+                new_C += (4.0 * self._inv_dx * weight) * g_v.outer_product(dpos)
+            self.v[s + 1, p] = new_v
+            self.C[s + 1, p] = new_C
+            xn = self.x[s, p] + self._dt * new_v
+            self.x[s + 1, p] = ti.min(ti.max(xn, ti.Vector(self._lo_clamp)), ti.Vector(self._hi_clamp))
+
+    def substep(self, s: int) -> None:
+        """Advance frame s -> s+1."""
+        n = self.n
+        self.compute_F_tmp(s, n)
+        self.svd(s, n)
+        self.plasticity_stress(s, n)
+        self.clear_grid(s)
+        self.p2g(s, n)
+        self.grid_op(s)
+        self.g2p(s, n)
+
+    def run(self) -> None:
+        """Run all S substeps of one action step: frame 0 -> frame S."""
+        for s in range(self.S):
+            self.substep(s)
+
+    @ti.kernel
+    def _check(self, f: ti.i32, n: ti.i32):
+        self.diag[0] = 0.0
+        self.diag[1] = 0.0
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            bad = 0
+            for i in ti.static(range(3)):
+                xi, vi = self.x[f, p][i], self.v[f, p][i]
+                if ti.math.isnan(xi) or ti.math.isnan(vi) or ti.abs(vi) > 1e30 or ti.abs(xi) > 1e30:
+                    bad = 1
+            if bad:
+                self.diag[0] += 1.0
+            else:
+                ti.atomic_max(self.diag[1], self.v[f, p].norm())
+
+    def health(self, frame: int) -> tuple[int, float]:
+        """(number of non-finite particles, max speed in m/s) at ``frame``."""
+        self._check(frame, self.n)
+        d = self.diag.to_numpy()
+        return int(d[0]), float(d[1])
+
+    # ------------------------------------------------------------------ adjoints
+
+    @ti.kernel
+    def g2p_grad(self, s: ti.i32, n: ti.i32):
+        """Adjoint of g2p: x/v/C grads of frame s+1 -> grid_v.grad[s] (scatter) and x.grad[s]."""
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            xs = self.x[s, p]
+            base, fx = self._stencil(xs)
+            w, dw = _bspline(fx)
+            # Re-evaluate the advection clamp: clamped axes pass no gradient.
+            gx1 = self.x.grad[s + 1, p]
+            new_v = self.v[s + 1, p]
+            xn = xs + self._dt * new_v
+            for d in ti.static(range(3)):
+                if xn[d] < self._lo_clamp[d] or xn[d] > self._hi_clamp[d]:
+                    gx1[d] = 0.0
+            gv = self.v.grad[s + 1, p] + self._dt * gx1
+            gC = self.C.grad[s + 1, p]
+            gfx = ti.Vector([0.0, 0.0, 0.0])
+            for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
+                off = ti.Vector([i, j, k])
+                dpos = ti.cast(off, self.real) - fx
+                g_v = self.grid_v[s, base + off]
+                weight = w[i][0] * w[j][1] * w[k][2]
+                grad_w = ti.Vector([dw[i][0] * w[j][1] * w[k][2], w[i][0] * dw[j][1] * w[k][2],
+                                    w[i][0] * w[j][1] * dw[k][2]])
+                cdot = gC @ dpos
+                self.grid_v.grad[s, base + off] += weight * (gv + 4.0 * self._inv_dx * cdot)
+                gfx += (gv.dot(g_v) + 4.0 * self._inv_dx * g_v.dot(cdot)) * grad_w
+                gfx -= (4.0 * self._inv_dx * weight) * (gC.transpose() @ g_v)
+            self.x.grad[s, p] += gx1 + self._inv_dx * gfx
+
+    @ti.kernel
+    def p2g_grad(self, s: ti.i32, n: ti.i32):
+        """Adjoint of p2g: grid grads of substep s -> v.grad[s], affine.grad[s], x.grad[s] (gathers)."""
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            base, fx = self._stencil(self.x[s, p])
+            w, dw = _bspline(fx)
+            mv = self._p_mass * self.v[s, p]
+            A = self.affine[s, p]
+            gv = ti.Vector([0.0, 0.0, 0.0])
+            gA = ti.Matrix.zero(self.real, 3, 3)
+            gfx = ti.Vector([0.0, 0.0, 0.0])
+            for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
+                off = ti.Vector([i, j, k])
+                dpos = (ti.cast(off, self.real) - fx) * self._dx
+                weight = w[i][0] * w[j][1] * w[k][2]
+                grad_w = ti.Vector([dw[i][0] * w[j][1] * w[k][2], w[i][0] * dw[j][1] * w[k][2],
+                                    w[i][0] * w[j][1] * dw[k][2]])
+                gmv = self.grid_mv.grad[s, base + off]
+                gm = self.grid_m.grad[s, base + off]
+                gv += (weight * self._p_mass) * gmv
+                gA += weight * gmv.outer_product(dpos)
+                gfx += (gmv.dot(mv + A @ dpos) + gm * self._p_mass) * grad_w
+                gfx -= (weight * self._dx) * (A.transpose() @ gmv)
+            self.v.grad[s, p] += gv
+            self.affine.grad[s, p] += gA
+            self.x.grad[s, p] += self._inv_dx * gfx
+
+    @ti.kernel
+    def svd_grad(self, s: ti.i32, n: ti.i32):
+        """Adjoint of F = U diag(sig) V^T given U/sig/V grads, in the split form that is exact at F = I.
+
+        gF = U (diag(g_sig) + M) V^T, with J = U^T gU, K = V^T gV, a = J - J^T, b = K - K^T and
+        M_ij = 0.5 (a_ij + b_ij) / (s_j - s_i) + 0.5 (a_ij - b_ij) / (s_i + s_j) for i != j
+        (gaps clamped to |s_j - s_i| >= 1e-6).
+        """
+        ti.loop_config(serialize=self._serial)
+        for p in range(n):
+            U = self.U[s, p]
+            V = self.V[s, p]
+            sg = self.sig[s, p]
+            J = U.transpose() @ self.U.grad[s, p]
+            K = V.transpose() @ self.V.grad[s, p]
+            a = J - J.transpose()
+            b = K - K.transpose()
+            gs = self.sig.grad[s, p]
+            M = ti.Matrix.zero(self.real, 3, 3)
+            for i, j in ti.static(ti.ndrange(3, 3)):
+                if ti.static(i == j):
+                    M[i, j] = gs[i]
+                else:
+                    gap = sg[j] - sg[i]
+                    if ti.abs(gap) < 1e-6:
+                        gap = 1e-6 if gap >= 0 else -1e-6
+                    tot = sg[i] + sg[j]
+                    if ti.abs(tot) < 1e-6:
+                        tot = 1e-6
+                    M[i, j] = 0.5 * (a[i, j] + b[i, j]) / gap + 0.5 * (a[i, j] - b[i, j]) / tot
+            self.F_tmp.grad[s, p] += U @ M @ V.transpose()
+
+    def zero_grads(self) -> None:
+        """Zero every gradient field before a backward pass."""
+        for f in (self.x, self.v, self.C, self.F, self.F_tmp, self.U, self.V, self.sig, self.affine,
+                  self.grid_mv, self.grid_m, self.grid_v, self.col_pos, self.col_quat):
+            f.grad.fill(0)
+
+    def substep_grad(self, s: int) -> None:
+        """Backward of substep s (requires the forward tape of frames 0..S and grads of frame s+1)."""
+        n = self.n
+        self.g2p_grad(s, n)
+        self.grid_op.grad(s)
+        self.p2g_grad(s, n)
+        self.plasticity_stress.grad(s, n)
+        self.svd_grad(s, n)
+        self.compute_F_tmp.grad(s, n)
+
+    def run_grad(self) -> None:
+        """Backward of a whole action step: grads at frame S -> grads at frame 0 and collider poses."""
+        for s in reversed(range(self.S)):
+            self.substep_grad(s)
+
