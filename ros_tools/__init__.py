@@ -6,6 +6,9 @@ They live outside ``diffskill_ros`` because that core library must never import 
 ``diffskill_ros.topic|node|launch`` modules are import shims that load these by name.
 """
 
+import os
+import random
+import socket
 import tempfile
 from pathlib import Path
 
@@ -53,3 +56,30 @@ def default_ros_env(env: dict | None = None) -> dict:
     out.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     out.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(fastdds_profile()))
     return out
+
+
+def lock_domain(lo: int = 1, hi: int = 101) -> tuple[int, socket.socket]:
+    """A ROS_DOMAIN_ID in [lo, hi] that no cooperating process holds, and the socket that holds it.
+
+    Locks like launch_testing's domain_coordinator: by binding local TCP port 32768 + id; the id
+    stays reserved until the returned socket is closed.
+
+    Raises:
+        RuntimeError: every id in the range is taken.
+    """
+    ids = list(range(lo, hi + 1))
+    random.shuffle(ids)
+    for d in ids:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            s.bind(("127.0.0.1", 32768 + d))
+            return d, s
+        except OSError:
+            s.close()
+    raise RuntimeError(f"no free ROS_DOMAIN_ID in {lo}..{hi}")
+
+
+def domain_range() -> tuple[int, int]:
+    """The domain-id range to allocate from: ``DIFFSKILL_ROS_DOMAIN_RANGE=lo-hi`` or 1-101."""
+    lo, hi = (int(x) for x in os.environ.get("DIFFSKILL_ROS_DOMAIN_RANGE", "1-101").split("-"))
+    return lo, hi

@@ -36,17 +36,9 @@ TALKER = Path(__file__).with_name("talker.py")
 
 
 def _lock_domain() -> tuple[int, socket.socket]:
-    lo, hi = (int(x) for x in os.environ.get("DIFFSKILL_ROS_DOMAIN_RANGE", "1-101").split("-"))
-    ids = list(range(lo, hi + 1))
-    random.shuffle(ids)
-    for d in ids:
-        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        try:
-            s.bind(("127.0.0.1", 32768 + d))
-            return d, s
-        except OSError:
-            s.close()
-    raise RuntimeError("no free ROS_DOMAIN_ID in 1..101")
+    from ros_tools import domain_range, lock_domain
+
+    return lock_domain(*domain_range())
 
 
 def _ros_env_vars(domain: int) -> dict[str, str]:

@@ -11,7 +11,7 @@ import sys
 import pytest
 import yaml
 
-from ros_helpers import TALKER, alive, group_members, python_cmd
+from ros_helpers import SIM_READY, SIM_START_TIMEOUT, TALKER, alive, group_members, python_cmd
 
 
 def _stack(tmp_path, nodes) -> str:
@@ -98,3 +98,21 @@ def test_default_stack_lists_existing_node_packages(dummy):
     names = [line.split(":")[0] for line in out.stdout.splitlines()]
     from ros_tools.launch import DEFAULT_NODES, _module_exists
     assert names == [m for m in DEFAULT_NODES if _module_exists(m)]
+
+
+def test_launch_stack_with_sim_node_up_and_down(ros_domain, spawn, probe, tmp_path):
+    from std_srvs.srv import Trigger
+
+    params = tmp_path / "sim.yaml"
+    params.write_text(yaml.safe_dump({"sim_node": {"ros__parameters": {"profile": "tiny", "mode": "lockstep"}}}))
+    stack = _stack(tmp_path, [{"name": "sim_node", "module": "sim_node", "params_file": str(params)},
+                              _talker("talker_a")])
+    launcher = spawn(python_cmd("-m", "diffskill_ros.launch", stack), "launch")
+    launcher.wait_for_output(r"\[sim_node\] .*" + SIM_READY, SIM_START_TIMEOUT)
+    resp = probe.call(Trigger, "/sim/step")
+    assert resp.success and resp.message == "step 1"  # params file honoured: lockstep mode
+    pids = _pids(launcher.text())
+    os.kill(launcher.pid, signal.SIGINT)
+    assert launcher.popen.wait(timeout=30) == 0, launcher.text()
+    assert "[INFO] [sim_node]: process has finished cleanly" in launcher.text()
+    _assert_no_strays(pids)
