@@ -153,8 +153,8 @@ def make_synthetic_trajectory(tools: Sequence[str], skill: str, config_index: in
         i += len(SYNTHETIC_TOOL_DIMS[t])
     A = i
     cfg_rng = np.random.default_rng([seed, config_index])
-    start = np.array([cfg_rng.uniform(20, 44), cfg_rng.uniform(30, 46), cfg_rng.uniform(7, 11),
-                      cfg_rng.uniform(4, 6)], np.float32)
+    start = np.array([cfg_rng.uniform(22, 42), cfg_rng.uniform(32, 46), cfg_rng.uniform(10, 14),
+                      cfg_rng.uniform(5, 7)], np.float32)
     rng = np.random.default_rng([seed, config_index, tools.index(skill) + 1])
     goal = _random_goal(start, skill, rng)
     k_skill = tools.index(skill)

@@ -126,11 +126,11 @@ def load_skill_models(run_dir: str | os.PathLike, device: str | torch.device = "
         norm = Normalization.from_dict(doc["normalization"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{meta_path}: invalid model config or normalization ({e})") from e
-    if expected_config is not None and config != expected_config:
-        raise CheckpointError(f"{meta_path}: model config differs from the expected one")
     if expected_manifest_digest is not None and doc.get("dataset_manifest_sha256") != expected_manifest_digest:
         raise CheckpointError(f"{meta_path}: trained on dataset manifest {str(doc.get('dataset_manifest_sha256'))[:12]}..., "
                               f"expected {expected_manifest_digest[:12]}...")
+    if expected_config is not None and config != expected_config:
+        raise CheckpointError(f"{meta_path}: model config differs from the expected one")
     models = SkillModels(config, norm)
     state = models.state_dict()
     for part in parts:

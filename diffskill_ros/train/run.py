@@ -30,12 +30,12 @@ METRICS_JSON = "metrics.json"
 
 
 def seed_everything(seed: int, num_threads: int) -> None:
-    """Seed python, numpy and torch; fix the thread count; deterministic torch algorithms."""
+    """Seed python, numpy and torch and fix the thread count (CPU kernels are then deterministic;
+    ``torch.use_deterministic_algorithms`` is not called: it imports the compiler stack, ~2 s)."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
     torch.set_num_threads(num_threads)
-    torch.use_deterministic_algorithms(True, warn_only=True)
 
 
 def model_config_for(ds: DemoDataset, cfg: TrainConfig) -> SkillModelsConfig:

@@ -1,0 +1,172 @@
+"""Stage-2 sampling on a hand-built buffer, and end-to-end training on tiny synthetic data (CPU)."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from diffskill_ros.data import make_synthetic_dataset
+from diffskill_ros.models import CheckpointError, load_skill_models
+from diffskill_ros.train import TrainConfig, bench_train
+from diffskill_ros.train.__main__ import build_parser, config_from_args
+from diffskill_ros.train.logs import read_log
+from diffskill_ros.train.run import train_run
+from diffskill_ros.train.sampling import (
+    TRAJ_GOAL, FrameIndex, best_remaining_done, feasibility_weights, sample_feasibility_batch, sample_policy_batch,
+)
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture
+def buffer():
+    """Three trajectories with T = 4, 3, 5 (frames 0-4, 5-8, 9-14)."""
+    emd = np.array([5, 3, 4, 1, 2,   3, 2, 2, 1,   9, 8, 7, 6, 5, 4], np.float32)
+    return FrameIndex(start=np.array([0, 5, 9]), horizon=np.array([4, 3, 5]), emd=emd)
+
+
+def _traj_of(index, frame):
+    return np.searchsorted(index.start, frame, side="right") - 1
+
+
+def test_best_remaining_done(buffer):
+    d = best_remaining_done(buffer)
+    # t is done iff emd[t] <= min(emd[t:]) of its trajectory.
+    np.testing.assert_array_equal(d, [0, 0, 0, 1, 1,  0, 0, 0, 1,  0, 0, 0, 0, 0, 1])
+
+
+def test_hindsight_relabelling(buffer):
+    rng = np.random.default_rng(0)
+    done_orig = best_remaining_done(buffer)
+    pb = sample_policy_batch(buffer, np.array([0, 1, 2]), 4000, rng, 1.0, done_orig)
+    tr = _traj_of(buffer, pb.frame)
+    np.testing.assert_array_equal(tr, pb.traj)
+    assert np.all(pb.relabelled) and np.all(_traj_of(buffer, pb.goal_frame) == pb.traj)
+    t, tg = pb.frame - buffer.start[tr], pb.goal_frame - buffer.start[tr]
+    assert np.all(t < buffer.horizon[tr]) and np.all(tg >= t) and np.all(tg <= buffer.horizon[tr])
+    np.testing.assert_array_equal(pb.done, (tg == t).astype(np.float32))  # done label: t' == t
+    assert set(np.unique(tg - t)) == set(range(6))  # every future offset, including the final frame
+    pb0 = sample_policy_batch(buffer, np.array([0, 1, 2]), 500, rng, 0.0, done_orig)
+    assert np.all(pb0.goal_frame == TRAJ_GOAL) and not pb0.relabelled.any()
+    np.testing.assert_array_equal(pb0.done, done_orig[pb0.frame])
+    ph = sample_policy_batch(buffer, np.array([0, 1, 2]), 4000, rng, 0.5, done_orig)
+    assert 0.45 < ph.relabelled.mean() < 0.55
+    only1 = sample_policy_batch(buffer, np.array([1]), 200, rng, 0.5, done_orig)
+    assert np.all(only1.traj == 1)
+
+
+def test_feasibility_sampling(buffer):
+    rng = np.random.default_rng(1)
+    fb = sample_feasibility_batch(buffer, np.array([0, 2]), np.array([0, 1, 2]), 300, 700, 50, rng)
+    assert fb.frame_t.shape == (1000,) and fb.n_random == 50
+    assert np.all(fb.label[:300] == 1) and np.all(fb.label[300:] == 0)
+    tp, gp = _traj_of(buffer, fb.frame_t[:300]), _traj_of(buffer, fb.frame_g[:300])
+    assert np.all(tp == gp) and set(tp) <= {0, 2} and np.all(fb.frame_g[:300] >= fb.frame_t[:300])
+    tn, gn = _traj_of(buffer, fb.frame_t[300:]), _traj_of(buffer, fb.frame_g[300:])
+    assert np.all(tn != gn), "buffer negatives must come from another trajectory"
+    assert set(gn) == {0, 1, 2}
+    w = feasibility_weights(300, 700, 50)
+    assert np.isclose(w.sum(), 1.0) and np.isclose(w[:300].sum(), 0.5)
+
+
+def _pca_latents(models, data, batch=512):
+    """Stand-in for a well-trained VAE's cached latents: 8-d PCA of the frames, unit variance.
+
+    A tiny test cannot afford the VAE epochs that make latents informative; stage 2's sampling and
+    losses are what these tests check, so they run on latents that carry the scene's information.
+    """
+    x = torch.cat([data.obs.float().flatten(1), data.goals.float().flatten(1)]).numpy().astype(np.float64)
+    mean = x.mean(0)
+    _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
+    z = (x - mean) @ vt[:8].T
+    z = torch.from_numpy((z / z.std(0)).astype(np.float32))
+    return z[: data.obs.shape[0]], z[data.obs.shape[0]:]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train")
+    make_synthetic_dataset(root / "data", n_traj=40, T=4, seed=0)
+    cfg = TrainConfig(vae_epochs=3, skill_epochs=12, bc_epochs=1, batch_size=32, vae_batch_size=32,
+                      n_buffer_neg=64, n_random_neg=64, head_hidden=(64, 64), tensorboard=False, progress=False)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("diffskill_ros.train.skills_stage.cache_latents", _pca_latents)
+        metrics = train_run(root / "data", root / "run", cfg)
+    return root, cfg, metrics
+
+
+def _curve(rows, stage, split, name):
+    return [float(r["value"]) for r in rows if (r["stage"], r["split"], r["name"]) == (stage, split, name)]
+
+
+def test_stages_run_and_losses_go_down(tiny_run):
+    root, cfg, m = tiny_run
+    rows = read_log(root / "run" / "log.csv")
+    for stage, name in (("vae", "loss"), ("skills", "total"), ("skills", "feas_0"), ("skills", "reward")):
+        c = _curve(rows, stage, "train", name)
+        assert len(c) >= 3 and np.mean(c[-2:]) < c[0], f"{stage}/{name} did not go down: {c}"
+    for f in ("vae.safetensors", "skills.safetensors", "bc.safetensors", "checkpoint.json", "metrics.json",
+              "loss_curves.png", "vae_grid.png", "log.csv"):
+        assert (root / "run" / f).is_file(), f
+    for k in ("vae_recon_mse", "reward_mse", "feas_acc", "action_mse/spatula", "action_mse/rolling_pin"):
+        assert np.isfinite(m[k]), k
+    assert m["checkpoint_bytes"] <= 10 * 1024 * 1024
+
+
+def test_feasibility_better_than_chance(tiny_run):
+    _, _, m = tiny_run
+    for tool in ("rolling_pin", "spatula"):
+        # Balanced accuracy over positives and (buffer + random) negatives, and buffer negatives
+        # alone (the hard ones: real observations of other demos).
+        assert m[f"feas_acc/{tool}"] > 0.7, m
+        assert m[f"feas_acc_buffer_neg/{tool}"] > 0.5 and m[f"feas_acc_pos/{tool}"] > 0.5, m
+
+
+def test_trained_run_loads(tiny_run):
+    root, _, m = tiny_run
+    models = load_skill_models(root / "run", parts=("vae", "skills", "bc"),
+                               expected_manifest_digest=m["dataset_manifest_sha256"])
+    assert models.config.action_tools == ("rolling_pin", "spatula")
+    doc = json.loads((root / "run" / "checkpoint.json").read_text())
+    assert doc["extra"]["train_config"]["w_feasibility"] == 10.0
+
+
+def test_skills_stage_continues_a_run_and_checks_data(tiny_run, tmp_path):
+    root, cfg, _ = tiny_run
+    with pytest.raises(CheckpointError, match="stage vae"):
+        train_run(root / "data", tmp_path / "fresh", TrainConfig(stage="skills", progress=False, tensorboard=False))
+    other = tmp_path / "other"
+    make_synthetic_dataset(other, n_traj=40, T=4, seed=1)
+    with pytest.raises(CheckpointError, match="dataset manifest"):
+        train_run(other, root / "run", dataclasses.replace(cfg, stage="skills"))
+
+
+def test_training_is_reproducible(tmp_path):
+    make_synthetic_dataset(tmp_path / "d", n_traj=3, T=3, seed=0)
+    cfg = TrainConfig(vae_epochs=1, skill_epochs=1, bc_epochs=1, batch_size=8, vae_batch_size=16, n_buffer_neg=16,
+                      n_random_neg=16, head_hidden=(32,), tensorboard=False, progress=False)
+    a = train_run(tmp_path / "d", tmp_path / "a", cfg)
+    b = train_run(tmp_path / "d", tmp_path / "b", cfg)
+    keys = [k for k in a if isinstance(a[k], float) and not k.endswith(("_wall_s", "_per_s"))]
+    assert keys and all(a[k] == b[k] or (np.isnan(a[k]) and np.isnan(b[k])) for k in keys)
+    ta = load_skill_models(tmp_path / "a", parts=("vae", "skills", "bc")).state_dict()
+    tb = load_skill_models(tmp_path / "b", parts=("vae", "skills", "bc")).state_dict()
+    assert all(torch.equal(ta[k], tb[k]) for k in ta)
+
+
+def test_cli_parser():
+    with pytest.raises(SystemExit) as e:
+        build_parser().parse_args(["--help"])
+    assert e.value.code == 0
+    cfg = config_from_args(build_parser().parse_args(
+        ["--data", "d", "--out", "o", "--stage", "vae", "--epochs", "3", "--bc-epochs", "1", "--head-hidden", "1024,1024"]))
+    assert (cfg.stage, cfg.vae_epochs, cfg.skill_epochs, cfg.bc_epochs, cfg.head_hidden) == ("vae", 3, 3, 1, (1024, 1024))
+
+
+def test_bench_train_smoke():
+    r = bench_train(n_configs=2, horizon=4, vae_epochs=1, skill_epochs=1, bc_epochs=1)
+    assert set(r["stages"]) == {"vae", "skills", "bc"}
+    assert all(s["samples_per_s"] > 0 and s["wall_s"] > 0 for s in r["stages"].values())
+    assert r["projected_full_training_s"] > 0
