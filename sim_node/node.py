@@ -18,10 +18,7 @@ from std_msgs.msg import Float64, Header
 from std_srvs.srv import Trigger
 
 import msgs_adapters as ma
-from diffskill_ros.sim.backend import init_taichi
-from diffskill_ros.sim.env import DoughEnv, SimulationDiverged
 from diffskill_ros.tasks import load_task
-from diffskill_ros.tasks.generators import make_configuration
 from sim_node import params
 from sim_node.commands import CommandBuffer
 from sim_node.publish import Publishers
@@ -35,6 +32,12 @@ class SimNode(Node):
     def __init__(self) -> None:
         super().__init__("sim_node")
         cfg = self.config = params.declare(self)
+        # The simulator (torch + Taichi) is imported only after the parameters validated, so a
+        # bad parameter fails in a second.
+        from diffskill_ros.sim.backend import init_taichi
+        from diffskill_ros.sim.env import DoughEnv, SimulationDiverged
+        from diffskill_ros.tasks.generators import make_configuration
+        self._diverged, self._make_configuration = SimulationDiverged, make_configuration
         self.task = load_task(cfg.task, {"camera": {"width": cfg.image_width, "height": cfg.image_height}})
         init_taichi()
         self.env = DoughEnv(self.task, cfg.profile)
@@ -75,7 +78,7 @@ class SimNode(Node):
 
     def _reset_episode(self, warm_up: bool = False) -> str:
         cfg = self.config
-        conf = make_configuration(self.task, cfg.split, cfg.config_index, cfg.seed, profile=cfg.profile)
+        conf = self._make_configuration(self.task, cfg.split, cfg.config_index, cfg.seed, profile=cfg.profile)
         self.env.reset(conf)
         if warm_up:  # compile the step and render kernels before anything is published
             self.env.step(np.zeros(self.env.action_dim))
@@ -92,7 +95,7 @@ class SimNode(Node):
         tools, x = self.env.tool_states(), self.env.particles()
         if not (np.isfinite(x).all() and all(np.isfinite(s.pos).all() and np.isfinite(s.quat).all()
                                               for s in tools.values())):
-            raise SimulationDiverged(f"non-finite state after step {self.env.step_count}")
+            raise self._diverged(f"non-finite state after step {self.env.step_count}")
         self.out.observation(self._stamp(), rgb, depth, tools, x)
 
     def _advance(self) -> bool:
@@ -103,7 +106,7 @@ class SimNode(Node):
             self.sim_ns += self.period_ns
             self.steps += 1
             self._publish()
-        except SimulationDiverged as exc:
+        except self._diverged as exc:
             self.divergences += 1
             self.get_logger().error(f"{exc}; resetting the episode")
             self._reset_episode()

@@ -28,7 +28,7 @@ W, H = 48, 40  # a non-default size checks the image-size parameters
 
 @pytest.fixture(scope="module")
 def sim(module_ros_domain, module_probe, tmp_path_factory):
-    proc = Proc(sim_cmd(f"image_width:={W}", f"image_height:={H}", "command_timeout:=0.2"),
+    proc = Proc(sim_cmd(f"image_width:={W}", f"image_height:={H}", "command_timeout:=0.2", "diagnostics_period:=0.2"),
                 tmp_path_factory.mktemp("sim") / "sim_node.log")
     try:
         proc.wait_for_output(SIM_READY, SIM_START_TIMEOUT)
@@ -145,11 +145,6 @@ def test_fuzzing_commands_leaves_the_node_alive_and_publishing(sim, module_probe
     diags = probe.collect(DiagnosticArray, "/diagnostics", qos="default")
     pubs = [probe.publisher(TwistStamped, f"/tools/{t}/delta_twist_cmds", depth=100) for t in ("spatula", "rolling_pin")]
     gen, sent = _bad_twists(), 0
-    for i in range(1200):
-        pubs[i % 2].publish(next(gen))
-        sent += 1
-        if i % 10 == 0:  # pace the burst a little: command subscriptions keep the last 10
-            probe.spin_for(0.02)
 
     def rejected():
         for arr in reversed(diags):
@@ -157,10 +152,20 @@ def test_fuzzing_commands_leaves_the_node_alive_and_publishing(sim, module_probe
                 if st.name == "sim_node: commands":
                     return int({kv.key: kv.value for kv in st.values}.get("rejected_total", 0))
         return 0
-    try:
-        probe.spin_until(lambda: rejected() >= 0.8 * sent, 20.0, f">= 80% of {sent} rejections on /diagnostics")
-    except AssertionError as exc:
-        raise AssertionError(f"{exc}; got {rejected()}") from None
+    probe.spin_until(lambda: diags, 10.0, "/diagnostics")
+    base = rejected()
+    # Batches of 50 (the command subscriptions keep 100), each sent once the node has counted the
+    # previous one on /diagnostics, so every message is taken and rejection counts are exact.
+    for _batch in range(24):
+        for _ in range(50):
+            pubs[sent % 2].publish(next(gen))
+            sent += 1
+        target = base + sent
+        try:
+            probe.spin_until(lambda: rejected() >= target, 20.0, f"{sent} rejections counted on /diagnostics")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; got {rejected() - base}") from None
+    assert rejected() - base == sent >= 1000
     assert sim.popen.poll() is None
     images = probe.collect(Image, COLOR)
     probe.spin_for(3.0)
@@ -171,7 +176,9 @@ def test_fuzzing_commands_leaves_the_node_alive_and_publishing(sim, module_probe
 
 
 def test_invalid_parameters_are_refused(ros_domain):
-    for bad in ("mode:=bogus", "control_rate:=fast", "task:=NoSuchTask"):
-        out = subprocess.run(sim_cmd(bad), capture_output=True, text=True, timeout=60)
-        assert out.returncode == 2, (bad, out.stdout, out.stderr)
-        assert "sim_node:" in out.stderr
+    bad = ("mode:=bogus", "control_rate:=fast", "task:=NoSuchTask")
+    procs = [subprocess.Popen(sim_cmd(b), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for b in bad]
+    for b, p in zip(bad, procs):
+        out, err = p.communicate(timeout=90)
+        assert p.returncode == 2, (b, out, err)
+        assert "sim_node:" in err
