@@ -401,7 +401,8 @@ def resolve(profile: SimProfile, physics: PhysicsConfig) -> Resolution:
     dx = profile.base_dx / qm
     dt = profile.base_dt / qm
     ratio = ACTION_DT / dt
-    substeps = int(round(ratio)) if profile.substep_rounding == "round" else int(ratio // 1.0)
+    # The original computes 2e-3 // dt in floating point: 19 at dt = 1e-4 (fmod semantics).
+    substeps = int(round(ratio)) if profile.substep_rounding == "round" else int(ACTION_DT // dt)
     substeps = max(1, substeps)
     if profile.restrict_grid:
         lo, hi = physics.scene_lo, physics.scene_hi

@@ -25,7 +25,7 @@ import taichi as ti
 
 from diffskill_ros.config import PhysicsConfig, Resolution
 from diffskill_ros.sim.backend import init_taichi, real_dtype
-from diffskill_ros.sim.sdf import quat_rotate, quat_rotate_inv, sdf_normal_static
+from diffskill_ros.sim.sdf import CAPSULE, quat_rotate, quat_rotate_inv, sdf_normal_static
 
 
 class SimulationDiverged(RuntimeError):
@@ -332,7 +332,7 @@ class MPMSolver:
                 self.grid_m[s, base + off] += weight * self._p_mass
 
     @ti.func
-    def _collide(self, s, c: ti.template(), xw, v):
+    def _collide(self, s, c: ti.template(), xw, v, grad_m):
         kind = ti.static(self.colliders[c].kind)
         size = ti.static(self.colliders[c].size)
         mu = ti.static(self.colliders[c].friction)
@@ -354,6 +354,12 @@ class MPMSolver:
             local = quat_rotate_inv(q0, xw - pos0)
             vc = (quat_rotate(q1, local) + pos1 - xw) / self._dt
             nrm = quat_rotate(q1, n_local)
+            if ti.static(kind != CAPSULE):
+                # In or near a box thinner than the B-spline support the face normal may point away from
+                # the dough; the grid-mass gradient says which side the dough is on. Without this
+                # flip a lifting spatula scoops the dough below it (measured at dx = 1/32, 1/48).
+                if nrm.dot(grad_m) < 0:
+                    nrm = -nrm
             vr = v - vc
             vn = vr.dot(nrm)
             vt = vr - ti.min(vn, 0.0) * nrm
@@ -373,8 +379,14 @@ class MPMSolver:
             if m > 1e-12:
                 v = self.grid_mv[s, I] / m + self._dt * ti.Vector(self._gravity)
                 xw = ti.Vector(self._origin) + ti.cast(I, self.real) * self._dx
+                grad_m = ti.Vector([0.0, 0.0, 0.0])
+                for d in ti.static(range(3)):
+                    e = ti.Vector.unit(3, d, ti.i32)
+                    hi = ti.min(I + e, ti.Vector(self._shape) - 1)
+                    lo = ti.max(I - e, 0)
+                    grad_m[d] = self.grid_m[s, hi] - self.grid_m[s, lo]
                 for c in ti.static(range(self.K)):
-                    v = self._collide(s, c, xw, v)
+                    v = self._collide(s, c, xw, v, grad_m)
                 # Floor: Coulomb friction on the tangential velocity, no penetration.
                 if xw[1] < self._floor and v[1] < 0:
                     if ti.static(self._ground_mu >= 10.0):
