@@ -369,6 +369,12 @@ class MPMSolver:
             out = vc + (1.0 - influence) * vr + influence * vt
         return out
 
+    @ti.func
+    def _mass_diff(self, s, I, d: ti.template()):
+        """Central difference of grid mass along axis d (clamped at the grid border), unscaled."""
+        e = ti.Vector.unit(3, d, ti.i32)
+        return self.grid_m[s, ti.min(I + e, ti.Vector(self._shape) - 1)] - self.grid_m[s, ti.max(I - e, 0)]
+
     @ti.kernel
     def grid_op(self, s: ti.i32):
         """Grid update: momentum -> velocity, gravity, tool contact, floor friction, slip walls."""
@@ -379,12 +385,7 @@ class MPMSolver:
             if m > 1e-12:
                 v = self.grid_mv[s, I] / m + self._dt * ti.Vector(self._gravity)
                 xw = ti.Vector(self._origin) + ti.cast(I, self.real) * self._dx
-                grad_m = ti.Vector([0.0, 0.0, 0.0])
-                for d in ti.static(range(3)):
-                    e = ti.Vector.unit(3, d, ti.i32)
-                    hi = ti.min(I + e, ti.Vector(self._shape) - 1)
-                    lo = ti.max(I - e, 0)
-                    grad_m[d] = self.grid_m[s, hi] - self.grid_m[s, lo]
+                grad_m = ti.Vector([self._mass_diff(s, I, 0), self._mass_diff(s, I, 1), self._mass_diff(s, I, 2)])
                 for c in ti.static(range(self.K)):
                     v = self._collide(s, c, xw, v, grad_m)
                 # Floor: Coulomb friction on the tangential velocity, no penetration.
