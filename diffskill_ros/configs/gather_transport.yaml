@@ -78,7 +78,7 @@ generator:
   sigma: 0.004                     # m
   y_noise_scale: 0.2
   seed_volume: 3.8147e-6           # m^3, nominal dough volume per clump: one original grid cell (1/64)^3
-  gathered: proxy
+  gathered: proxy                  # or simulated: the scripted gripper in the simulator (tasks/gather_sim.py), ~20 s per configuration
   mound_aspect: 0.6                # dome height / dome radius of the gathered proxy
   sphere_radius: [0.04, 0.07]      # m, board-sphere goals
   board_sphere_x: [0.36, 0.40]     # m

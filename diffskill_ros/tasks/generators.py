@@ -349,6 +349,8 @@ def _params(task: TaskConfig) -> Mapping[str, Any]:
                 raise ValueError(f"task {task.name}: pair {pair} goes backwards")
     if p["sampling"] not in ("jittered", "uniform"):
         raise ValueError(f"task {task.name}: sampling must be 'jittered' or 'uniform'")
+    if kind == "gather_transport" and p["gathered"] == "simulated" and "simulated" not in _GATHER_BACKENDS:
+        import diffskill_ros.tasks.gather_sim  # noqa: F401  (registers itself; needs the simulator)
     if kind == "gather_transport" and p["gathered"] not in _GATHER_BACKENDS:
         raise ValueError(f"task {task.name}: gather backend {p['gathered']!r} not registered; "
                          f"registered: {sorted(_GATHER_BACKENDS)}")
