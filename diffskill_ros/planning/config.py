@@ -1,0 +1,89 @@
+"""Planner and skill-execution settings (frozen; reference section 5 numbers unless noted)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Latent subgoal planning: exhaustive tool-sequence search + Adam over subgoal latents.
+
+    Args:
+        horizon: H, skills per plan (reference plan_step: 2; 3 for CutRearrange). 0 = the task's
+            ``num_stages``.
+        n_seeds: N, initial latent sets z_1..z_H ~ N(0, I) per tool sequence (reference 1000).
+        iterations: Adam iterations (reference 500).
+        lr: Adam learning rate (reference 0.5).
+        max_sq_norm: M, every subgoal is projected onto ||z_i||^2 <= M after every step (and at
+            the start). Reference min_zlogl -4: -0.5 ||z||^2 >= -4, i.e. M = 8.
+        feasibility_floor: f is clamped below at this in the score (0.01).
+        reward_scale: r_bar = exp(reward_scale * min(R, 0)) (10).
+        feasibility_bonus: loss = -score - feasibility_bonus * sum_i f_i (0.01).
+        top_k: best seeds kept per sequence for plots (3).
+        seed: seed of the initial latents (planning is deterministic for a fixed seed and
+            thread count).
+        batch_sequences: optimise all K^H sequences in one batch (same result, faster).
+        dtype: 'float32', 'bfloat16' (autocast of the heads' matmuls and their backward; ~3x
+            faster on CPUs with AMX / AVX512-BF16, emulated and slow elsewhere) or 'auto'
+            (bfloat16 where the CPU has native support, else float32; see :func:`resolve_dtype`).
+    """
+
+    horizon: int = 0
+    n_seeds: int = 1000
+    iterations: int = 500
+    lr: float = 0.5
+    max_sq_norm: float = 8.0
+    feasibility_floor: float = 0.01
+    reward_scale: float = 10.0
+    feasibility_bonus: float = 0.01
+    top_k: int = 3
+    seed: int = 0
+    batch_sequences: bool = True
+    dtype: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.horizon < 0 or self.n_seeds < 1 or self.iterations < 0 or self.top_k < 1:
+            raise ValueError(f"need horizon >= 0, n_seeds >= 1, iterations >= 0, top_k >= 1; got {self}")
+        if not (self.lr > 0 and self.max_sq_norm > 0 and self.feasibility_floor >= 0 and self.reward_scale >= 0):
+            raise ValueError(f"need lr > 0, max_sq_norm > 0, feasibility_floor >= 0, reward_scale >= 0; got {self}")
+        if self.dtype not in ("float32", "bfloat16", "auto"):
+            raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'auto', got {self.dtype!r}")
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """Closed-loop execution of a plan's skills (reference compose_skills.execute).
+
+    Args:
+        max_steps: T, policy steps per skill at most (reference 50).
+        zero_steps: zero-action steps after each skill, with the tools back at their start poses,
+            so the dough settles (reference 10).
+        done_threshold: a skill ends early once its done probability rounds to 1, i.e. >= this;
+            never on its first step (0.5).
+    """
+
+    max_steps: int = 50
+    zero_steps: int = 10
+    done_threshold: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.max_steps < 1 or self.zero_steps < 0 or not 0.0 < self.done_threshold <= 1.0:
+            raise ValueError(f"need max_steps >= 1, zero_steps >= 0, done_threshold in (0, 1]; got {self}")
+
+
+def native_bf16() -> bool:
+    """Whether this CPU has native bfloat16 matmuls (AMX-BF16 or AVX512-BF16; Linux /proc/cpuinfo)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line for line in f if line.startswith("flags")), "").split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_dtype(dtype: str) -> str:
+    """'auto' -> 'bfloat16' on CPUs with native bf16 (:func:`native_bf16`), else 'float32'."""
+    if dtype != "auto":
+        return dtype
+    return "bfloat16" if native_bf16() else "float32"

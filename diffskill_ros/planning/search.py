@@ -1,0 +1,222 @@
+"""Exhaustive search over the K^H tool sequences, each with N Adam-optimised subgoal seeds.
+
+For a sequence (k_1..k_H) and subgoals z_1..z_H (z_0 = the observation's latent, z_g the goal's),
+reference section 5::
+
+    F_i   = f_{k_i}(z_{i-1}, z_i)                       feasibility of skill i
+    R     = r(z_H, z_g)                                 predicted reward (-Sinkhorn), <= 0
+    score = prod_i max(F_i, 0.01) * exp(10 min(R, 0))
+    loss  = -score - 0.01 sum_i F_i                     (the planner's cost C)
+
+This module knows the heads only as two callables (``feasibility(tool, z_t, z_g)`` and
+``reward(z_t, z_g)``); :func:`plan_with_models` binds them to :class:`~diffskill_ros.models.SkillModels`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from diffskill_ros.planning.config import PlannerConfig, resolve_dtype
+from diffskill_ros.planning.planner import adam_optimize, project_ball
+
+FeasibilityFn = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]
+RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def tool_sequences(n_tools: int, horizon: int) -> list[tuple[int, ...]]:
+    """All K^H tool sequences in lexicographic order, e.g. K=2, H=2: (0,0), (0,1), (1,0), (1,1)."""
+    if n_tools < 1 or horizon < 1:
+        raise ValueError(f"need n_tools >= 1 and horizon >= 1, got {n_tools}, {horizon}")
+    return list(itertools.product(range(n_tools), repeat=horizon))
+
+
+@dataclass
+class SequenceResult:
+    """Best seeds of one tool sequence.
+
+    Args:
+        tools: the sequence (tool ids).
+        score: best final score over its seeds.
+        top_scores: (top_k,) scores of its best seeds, descending.
+        top_latents: (top_k, H, D) their subgoals.
+        feasibility: (H,) F_i of the best seed.
+        reward: R of the best seed (Sinkhorn units).
+        planning_time_s: its share of the optimisation wall time, seconds.
+    """
+
+    tools: tuple[int, ...]
+    score: float
+    top_scores: np.ndarray
+    top_latents: torch.Tensor
+    feasibility: np.ndarray
+    reward: float
+    planning_time_s: float
+
+
+@dataclass
+class PlanResult:
+    """Output of :func:`search_plans`.
+
+    Args:
+        tools: the chosen sequence (tool ids).
+        latents: (H, D) its subgoals z_1..z_H.
+        score: its score.
+        feasibility: (H,) F_i; reward: R.
+        sequences: every sequence's :class:`SequenceResult`, in search order.
+        planning_time_s: total wall time, seconds.
+        loss_history: (iterations + 1,) mean loss over all seeds.
+        dtype: the precision the heads ran in ('float32' or 'bfloat16').
+    """
+
+    tools: tuple[int, ...]
+    latents: torch.Tensor
+    score: float
+    feasibility: np.ndarray
+    reward: float
+    sequences: list[SequenceResult] = field(default_factory=list)
+    planning_time_s: float = 0.0
+    loss_history: torch.Tensor | None = None
+    dtype: str = "float32"
+
+    @property
+    def time_per_sequence_s(self) -> float:
+        """Mean planning wall time per tool sequence, seconds."""
+        return self.planning_time_s / max(len(self.sequences), 1)
+
+
+def score_terms(feas: torch.Tensor, reward: torch.Tensor, cfg: PlannerConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(score (B,), loss (B,)) from feasibilities (B, H) and rewards (B,) (module docstring)."""
+    score = feas.clamp_min(cfg.feasibility_floor).prod(dim=-1) * torch.exp(cfg.reward_scale * reward.clamp(max=0.0))
+    return score, -score - cfg.feasibility_bonus * feas.sum(dim=-1)
+
+
+def _batch_terms(z: torch.Tensor, z_obs: torch.Tensor, z_goal: torch.Tensor, seq_of_row: torch.Tensor,
+                 feasibility: FeasibilityFn, reward: RewardFn) -> tuple[torch.Tensor, torch.Tensor]:
+    """Feasibilities (B, H) and rewards (B,) of B rows, row b using sequence ``seq_of_row[b]`` (B, H)."""
+    B, H, D = z.shape
+    prev = torch.cat([z_obs.expand(B, 1, D), z[:, :-1]], dim=1)
+    cols = []
+    for i in range(H):
+        tools_i = seq_of_row[:, i]
+        groups = [(k, (tools_i == k).nonzero().squeeze(1)) for k in torch.unique(tools_i).tolist()]
+        if len(groups) == 1:
+            cols.append(feasibility(groups[0][0], prev[:, i], z[:, i]))
+            continue
+        parts = [feasibility(k, prev[idx, i], z[idx, i]) for k, idx in groups]
+        order = torch.cat([idx for _, idx in groups])
+        cols.append(torch.cat(parts)[torch.argsort(order)])
+    return torch.stack(cols, dim=1).float(), reward(z[:, -1], z_goal.expand(B, D)).float()
+
+
+def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tensor, z_goal: torch.Tensor,
+                 n_tools: int, cfg: PlannerConfig, sequences: Sequence[Sequence[int]] | None = None) -> PlanResult:
+    """Optimise N subgoal seeds for each tool sequence and return the best (sequence, subgoals).
+
+    Args:
+        feasibility: (tool id, z_t (B, D), z_g (B, D)) -> F (B,) in [0, 1], differentiable.
+        reward: (z_t (B, D), z_g (B, D)) -> R (B,), Sinkhorn units (<= 0), differentiable.
+        z_obs: (D,) latent of the current observation (z_0).
+        z_goal: (D,) latent of the goal.
+        n_tools: K.
+        cfg: planner settings; ``cfg.horizon`` must be >= 1 here.
+        sequences: the sequences to search (default all K^H, :func:`tool_sequences`).
+
+    Returns:
+        :class:`PlanResult` (the best seed over all sequences; ties go to the earlier sequence).
+    """
+    H = cfg.horizon
+    if H < 1:
+        raise ValueError("cfg.horizon must be >= 1 (resolve 0 to the task's num_stages first)")
+    seqs = [tuple(int(k) for k in s) for s in (sequences if sequences is not None else tool_sequences(n_tools, H))]
+    if not seqs or any(len(s) != H or not all(0 <= k < n_tools for k in s) for s in seqs):
+        raise ValueError(f"every sequence needs {H} tool ids in [0, {n_tools}), got {seqs}")
+    z_obs, z_goal = z_obs.detach().float().reshape(1, -1), z_goal.detach().float().reshape(1, -1)
+    D, N, S = z_obs.shape[1], cfg.n_seeds, len(seqs)
+    gen = torch.Generator().manual_seed(int(cfg.seed))
+    z_init = torch.randn(S, N, H, D, generator=gen)
+    seq_t = torch.tensor(seqs, dtype=torch.long)
+    project = lambda z: project_ball(z, cfg.max_sq_norm)  # noqa: E731
+    dtype = resolve_dtype(cfg.dtype)
+    cast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if dtype == "bfloat16" else contextlib.nullcontext
+
+    def run(z0: torch.Tensor, rows: torch.Tensor):
+        def loss_fn(z: torch.Tensor) -> torch.Tensor:
+            with cast():
+                f, r = _batch_terms(z, z_obs, z_goal, rows, feasibility, reward)
+            return score_terms(f, r, cfg)[1]
+        return adam_optimize(loss_fn, z0, project, cfg.lr, cfg.iterations)
+
+    t0 = time.perf_counter()
+    if cfg.batch_sequences:
+        res = run(z_init.reshape(S * N, H, D), seq_t.repeat_interleave(N, dim=0))
+        z_all, history = res.z.reshape(S, N, H, D), res.loss_history
+        times = [res.wall_s / S] * S
+    else:
+        outs = [run(z_init[s], seq_t[s].expand(N, H)) for s in range(S)]
+        z_all = torch.stack([o.z for o in outs])
+        history = torch.stack([o.loss_history for o in outs]).mean(0)
+        times = [o.wall_s for o in outs]
+    with torch.no_grad(), cast():
+        f, r = _batch_terms(z_all.reshape(S * N, H, D), z_obs, z_goal, seq_t.repeat_interleave(N, dim=0),
+                            feasibility, reward)
+    score = score_terms(f, r, cfg)[0].reshape(S, N)
+    f, r = f.reshape(S, N, H), r.reshape(S, N)
+    k = min(cfg.top_k, N)
+    results = []
+    for s in range(S):
+        top = torch.topk(score[s], k)
+        b = int(top.indices[0])
+        results.append(SequenceResult(seqs[s], float(top.values[0]), top.values.numpy().copy(),
+                                      z_all[s, top.indices].clone(), f[s, b].numpy().copy(), float(r[s, b]), times[s]))
+    best = max(range(S), key=lambda s: (results[s].score, -s))
+    bs = results[best]
+    return PlanResult(bs.tools, bs.top_latents[0].clone(), bs.score, bs.feasibility, bs.reward, results,
+                      time.perf_counter() - t0, history, dtype)
+
+
+@contextlib.contextmanager
+def frozen(module: torch.nn.Module):
+    """Temporarily turn off requires_grad on a module's parameters (planning needs dC/dz only)."""
+    flags = [(p, p.requires_grad) for p in module.parameters()]
+    for p, _ in flags:
+        p.requires_grad_(False)
+    try:
+        yield module
+    finally:
+        for p, f in flags:
+            p.requires_grad_(f)
+
+
+def plan_with_models(models, obs: torch.Tensor, goal: torch.Tensor, cfg: PlannerConfig,
+                     sequences: Sequence[Sequence[int]] | None = None) -> PlanResult:
+    """Plan from an observation and a goal image with a task's trained models.
+
+    Args:
+        models: :class:`~diffskill_ros.models.SkillModels` (eval mode).
+        obs: (1, 4, H, W) or (4, H, W) normalised current observation.
+        goal: same shape, the goal observation.
+        cfg: planner settings (``horizon`` >= 1).
+        sequences: restrict the search to these tool sequences (ablations); default all.
+    """
+    obs, goal = obs.reshape(1, *obs.shape[-3:]), goal.reshape(1, *goal.shape[-3:])
+    with frozen(models):
+        z_obs, z_goal = models.encode(obs)[0], models.encode(goal)[0]
+        return search_plans(models.feasibility_prob, models.reward_value, z_obs, z_goal,
+                            models.config.n_tools, cfg, sequences)
+
+
+@torch.no_grad()
+def subgoal_images(models, latents: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Decode subgoals to images: latents (H, D) -> (rgb uint8 (H, h, w, 3), metric depth float32 (H, h, w)).
+
+    These (not the raw float decodings) are what the policy sees as goals, in process and through
+    ROS alike (an ``rgb8`` + ``32FC1`` image pair carries them exactly).
+    """
+    return models.normalization.tensor_to_rgbd(models.decode(latents.reshape(-1, latents.shape[-1])))

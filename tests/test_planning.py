@@ -1,0 +1,129 @@
+"""Planner on hand-built feasibility / reward functions, projection, executor state machine."""
+
+import numpy as np
+import pytest
+import torch
+
+from diffskill_ros.planning import (Command, ExecutorConfig, PlannerConfig, SkillExecutor, adam_optimize,
+                                    project_ball, score_terms, search_plans, tool_sequences)
+
+torch.set_num_threads(1)
+
+GOAL = torch.tensor([1.5, 1.5])
+
+
+def feasibility(tool, a, b):
+    """Tool 0 moves along x only; tool 1 along y only, and only once x >= 1 (so order matters)."""
+    if tool == 0:
+        return torch.exp(-((b[:, 1] - a[:, 1]) ** 2) / 0.01)
+    return torch.exp(-((b[:, 0] - a[:, 0]) ** 2) / 0.01) * torch.sigmoid(10 * (a[:, 0] - 1.0))
+
+
+def reward(z, g):
+    return -(z - g).norm(dim=-1)
+
+
+def test_tool_sequences():
+    assert tool_sequences(2, 2) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert len(tool_sequences(2, 3)) == 8 and len(tool_sequences(3, 2)) == 9
+
+
+def test_score_terms_match_the_reference_form():
+    f = torch.tensor([[0.5, 0.001], [1.0, 0.8]])
+    r = torch.tensor([-0.1, 0.3])
+    score, loss = score_terms(f, r, PlannerConfig())
+    want = torch.tensor([0.5 * 0.01 * np.exp(-1.0), 0.8 * 1.0])
+    torch.testing.assert_close(score, want.float())
+    torch.testing.assert_close(loss, -want.float() - 0.01 * f.sum(-1))
+
+
+@pytest.mark.parametrize("batch", [True, False])
+def test_planner_finds_the_known_best_sequence_and_subgoals(batch):
+    cfg = PlannerConfig(horizon=2, n_seeds=200, iterations=300, lr=0.05, batch_sequences=batch, dtype="float32")
+    res = search_plans(feasibility, reward, torch.zeros(2), GOAL, 2, cfg)
+    assert res.tools == (0, 1)
+    torch.testing.assert_close(res.latents[0], torch.tensor([1.5, 0.0]), atol=0.08, rtol=0)
+    torch.testing.assert_close(res.latents[1], GOAL, atol=0.08, rtol=0)
+    assert res.score > 0.9 and res.feasibility.min() > 0.9
+    by_seq = {s.tools: s.score for s in res.sequences}
+    assert set(by_seq) == {(0, 0), (0, 1), (1, 0), (1, 1)}
+    assert by_seq[(0, 1)] == max(by_seq.values()) and max(by_seq[(0, 0)], by_seq[(1, 0)], by_seq[(1, 1)]) < 0.3
+    assert all(s.planning_time_s > 0 for s in res.sequences) and res.planning_time_s > 0
+    assert all(len(s.top_scores) == cfg.top_k and np.all(np.diff(s.top_scores) <= 0) for s in res.sequences)
+
+
+def test_batched_and_per_sequence_search_agree():
+    kw = dict(horizon=2, n_seeds=32, iterations=20, lr=0.05, dtype="float32")
+    a = search_plans(feasibility, reward, torch.zeros(2), GOAL, 2, PlannerConfig(batch_sequences=True, **kw))
+    b = search_plans(feasibility, reward, torch.zeros(2), GOAL, 2, PlannerConfig(batch_sequences=False, **kw))
+    assert a.tools == b.tools
+    torch.testing.assert_close(a.latents, b.latents, atol=1e-5, rtol=0)
+    c = search_plans(feasibility, reward, torch.zeros(2), GOAL, 2, PlannerConfig(batch_sequences=True, **kw))
+    assert torch.equal(a.latents, c.latents), "planning is not deterministic"
+
+
+def test_sequence_restriction():
+    cfg = PlannerConfig(horizon=2, n_seeds=16, iterations=5, dtype="float32")
+    res = search_plans(feasibility, reward, torch.zeros(2), GOAL, 2, cfg, sequences=[(1, 1)])
+    assert res.tools == (1, 1) and len(res.sequences) == 1
+    with pytest.raises(ValueError):
+        search_plans(feasibility, reward, torch.zeros(2), GOAL, 2, cfg, sequences=[(0, 2)])
+
+
+def test_projection_keeps_every_latent_inside_the_ball():
+    M = 2.0
+    seen = []
+
+    def outward(z):  # pulls every latent away from the origin
+        seen.append(float((z.detach() ** 2).sum(-1).max()))
+        return -(z ** 2).sum(dim=(1, 2))
+    z0 = 3.0 * torch.randn(64, 3, 5, generator=torch.Generator().manual_seed(0))
+    assert float((z0 ** 2).sum(-1).max()) > M
+    res = adam_optimize(outward, z0, lambda z: project_ball(z, M), lr=0.5, iterations=50)
+    assert len(seen) == 51 and max(seen) <= M * (1 + 1e-5)
+    sq = (res.z ** 2).sum(-1)
+    assert float(sq.max()) <= M * (1 + 1e-5) and float(sq.min()) > 0.99 * M  # pushed onto the sphere
+    inner = torch.full((4, 5), 0.1)
+    assert torch.equal(project_ball(inner, M), inner)
+
+
+def test_bfloat16_planning_agrees():
+    cfg = PlannerConfig(horizon=2, n_seeds=100, iterations=150, lr=0.05, dtype="bfloat16")
+    res = search_plans(feasibility, reward, torch.zeros(2), GOAL, 2, cfg)
+    assert res.tools == (0, 1) and res.dtype == "bfloat16"
+    torch.testing.assert_close(res.latents[1], GOAL, atol=0.15, rtol=0)
+
+
+def test_executor_commands():
+    # done probability from the observation's first value; it says "done" from observation 2 on
+    calls = []
+
+    def policy(tool, obs, goal):
+        calls.append((tool, float(obs.flatten()[0]), float(goal.flatten()[0])))
+        return np.full(4, tool + 1.0), 1.0 if obs.flatten()[0] >= 2 else 0.0
+    goals = [torch.full((1, 4, 2, 2), 10.0), torch.full((1, 4, 2, 2), 20.0)]
+    ex = SkillExecutor(policy, [1, 0], goals, 4, ExecutorConfig(max_steps=3, zero_steps=2))
+    kinds, n = [], 0
+    while True:
+        obs = torch.full((1, 4, 2, 2), float(n)) if ex.needs_observation else None
+        c = ex.next(obs)
+        kinds.append((c.kind, c.skill, c.tool))
+        if c.kind == "finished":
+            break
+        if c.kind in ("act", "zero"):
+            n += 1
+            assert c.action.shape == (4,)
+        if c.kind == "zero":
+            assert not c.action.any()
+    # skill 0: obs 0, 1 act; obs 2 says done -> stop; reset; 2 zero steps (obs 3, 4)
+    # skill 1: obs 4 is "done" but never on the first step -> act; obs 5 done -> stop
+    assert kinds == [("act", 0, 1), ("act", 0, 1), ("reset_tools", 0, 1), ("zero", 0, 1), ("zero", 0, 1),
+                     ("act", 1, 0), ("reset_tools", 1, 0), ("zero", 1, 0), ("zero", 1, 0), ("finished", -1, -1)]
+    assert ex.skill_steps == [2, 1] and ex.finished
+    assert [c[2] for c in calls] == [10, 10, 10, 20, 20]
+    with pytest.raises(ValueError):
+        SkillExecutor(policy, [0], [], 4).next(None)
+    fresh = SkillExecutor(policy, [0], goals[:1], 4)
+    with pytest.raises(ValueError, match="observation"):
+        fresh.next(None)
+    assert isinstance(Command("finished", -1, -1), Command)
