@@ -1,0 +1,145 @@
+"""``python -m diffskill_ros.evaluate --task TASK --method M --configs N [--split test] [--through-ros]``.
+
+Runs a method on the first N configurations of a split and writes, under ``--out``:
+``<task>_<method>.json`` / ``.md`` (per configuration), ``summary.json`` + ``table.md`` (every
+(task, method) evaluated into this folder, shaped like the paper's Table 1 and ablation table),
+``<task>_<method>/config_<i>.png`` (plan figure) and ``config_<i>.mp4`` (execution video).
+
+With ``--through-ros`` each episode runs through sim_node + planner_node + policy_node in
+lockstep (``ros_tools.episode``, loaded by name: this core library never imports ROS) and gives
+the same numbers as the in-process path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from diffskill_ros.evaluation.config import METHOD_NOTES, METHODS, EvalConfig
+from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI's parser (defaults from :class:`EvalConfig`, :class:`PlannerConfig`, :class:`ExecutorConfig`)."""
+    d, p, e = EvalConfig(), PlannerConfig(), ExecutorConfig()
+    ap = argparse.ArgumentParser(prog="python -m diffskill_ros.evaluate", description=__doc__.split("\n\n")[0],
+                                 epilog="methods:\n" + "\n".join(f"  {m}: {METHOD_NOTES[m]}" for m in METHODS),
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default=d.task, help=f"task name (default {d.task})")
+    ap.add_argument("--method", default=d.method, choices=METHODS, help=f"method (default {d.method})")
+    ap.add_argument("--configs", type=int, default=d.configs, help=f"number of configurations (default {d.configs})")
+    ap.add_argument("--split", default=d.split, help=f"configuration split (default {d.split})")
+    ap.add_argument("--seed", type=int, default=d.seed, help="configuration seed (default 0)")
+    ap.add_argument("--profile", default=d.profile, help=f"simulator profile (default {d.profile})")
+    ap.add_argument("--models", default=None, help="training run directory (default models/<task>)")
+    ap.add_argument("--out", default=d.out, help=f"output directory (default {d.out})")
+    ap.add_argument("--through-ros", action="store_true", help="run through sim_node + planner_node + policy_node")
+    ap.add_argument("--seeds", type=int, default=p.n_seeds, help=f"planner seeds per tool sequence ({p.n_seeds})")
+    ap.add_argument("--iterations", type=int, default=p.iterations, help=f"planner Adam iterations ({p.iterations})")
+    ap.add_argument("--lr", type=float, default=p.lr, help=f"planner Adam lr ({p.lr})")
+    ap.add_argument("--horizon", type=int, default=p.horizon, help="skills per plan (0 = the task's num_stages)")
+    ap.add_argument("--dtype", default=p.dtype, choices=("auto", "float32", "bfloat16"), help="planner precision")
+    ap.add_argument("--max-steps", type=int, default=e.max_steps, help=f"policy steps per skill ({e.max_steps})")
+    ap.add_argument("--zero-steps", type=int, default=e.zero_steps, help=f"settling steps per skill ({e.zero_steps})")
+    ap.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (default 1)")
+    ap.add_argument("--ni-every", type=int, default=d.ni_every, help="metric every n steps (default 10)")
+    ap.add_argument("--no-figure", action="store_true", help="skip the plan figures")
+    ap.add_argument("--no-video", action="store_true", help="skip the MP4s")
+    ap.add_argument("--oracle-iterations", type=int, default=None, help="trajopt_oracle Adam iterations")
+    ap.add_argument("--rl-run", default=None, help="sac/td3 run directory (default <models>/<method>)")
+    return ap
+
+
+def config_from_args(a: argparse.Namespace) -> EvalConfig:
+    """EvalConfig from parsed arguments."""
+    return EvalConfig(
+        task=a.task, method=a.method, configs=a.configs, split=a.split, seed=a.seed, profile=a.profile,
+        models=a.models, out=a.out, through_ros=a.through_ros,
+        planner=PlannerConfig(horizon=a.horizon, n_seeds=a.seeds, iterations=a.iterations, lr=a.lr, dtype=a.dtype),
+        executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps), threads=a.threads,
+        ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_iterations=a.oracle_iterations,
+        rl_run=a.rl_run)
+
+
+def run_evaluation(cfg: EvalConfig, log=print) -> dict[str, Any]:
+    """Evaluate ``cfg.method`` on ``cfg.configs`` configurations; returns the run's JSON document.
+
+    Raises:
+        FileNotFoundError / CheckpointError: models missing (see scripts/train_bundled.sh).
+        RuntimeError: a baseline's package is missing.
+    """
+    import torch
+
+    from diffskill_ros.evaluation.episode import EpisodeRunner, Episode, score_frames
+    from diffskill_ros.evaluation.report import plan_figure, write_run, write_video
+    from diffskill_ros.losses import success
+    from diffskill_ros.models import load_skill_models
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import make_configuration
+
+    torch.set_num_threads(cfg.threads)
+    task = load_task(cfg.task)
+    models = None
+    if cfg.method != "trajopt_oracle":
+        parts = ("vae", "skills", "bc") if cfg.method == "bc" else ("vae", "skills")
+        if cfg.method not in ("sac", "td3"):
+            if not (cfg.models_dir() / "checkpoint.json").exists():
+                raise FileNotFoundError(f"no models in {cfg.models_dir()}: pass --models RUN_DIR or build the "
+                                        f"bundled ones with scripts/train_bundled.sh")
+            models = load_skill_models(cfg.models_dir(), parts=parts)
+    out = Path(cfg.out)
+    media = out / f"{cfg.task}_{cfg.method}{'_ros' if cfg.through_ros else ''}"
+    rows = []
+    runner = env = None
+    for i in range(cfg.configs):
+        conf = make_configuration(task, cfg.split, i, cfg.seed, profile=cfg.profile)
+        if cfg.through_ros:
+            ros = importlib.import_module("ros_tools.episode")
+            frames, plan, subgoals, goal, wall = ros.run_episode(cfg, i)
+            ni, final = score_frames(task, conf, frames, cfg)
+            ep = Episode(i, conf.stage, cfg.method, plan, subgoals, goal, frames, ni, final, success(task, final),
+                         wall, {"through_ros": True})
+        else:
+            if runner is None:
+                from diffskill_ros.sim.env import DoughEnv
+                env = DoughEnv(task, cfg.profile)
+                runner = EpisodeRunner(cfg, task, env, models)
+            ep = runner.run(conf)
+        if cfg.figure:
+            plan_figure(media / f"config_{i}.png", ep)
+        if cfg.video:
+            write_video(media / f"config_{i}.mp4", ep, cfg.fps)
+        rows.append(ep.summary())
+        log(f"{cfg.task} {cfg.method} config {i} ({conf.stage}): NI {ep.final_ni:.3f}"
+            f"{' success' if ep.success else ''}, plan {(ep.plan or {}).get('skills')}, {ep.wall_s:.1f} s")
+    meta = {"config": dataclasses.asdict(cfg), "models": str(cfg.models_dir()), "media": str(media)}
+    doc = write_run(out, cfg.task, cfg.method + ("_ros" if cfg.through_ros else ""), rows, meta)
+    log(f"{cfg.task} {cfg.method}: NI {doc['ni_mean']:.3f} ± {doc['ni_std']:.3f}, success "
+        f"{100 * doc['success_rate']:.0f}% over {doc['n']}; tables in {out}/table.md, figures/videos in {media}")
+    return doc
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point."""
+    a = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(a)
+    except ValueError as exc:
+        print(f"evaluate: {exc}", file=sys.stderr)
+        return 2
+    try:
+        doc = run_evaluation(cfg)
+    except (FileNotFoundError, RuntimeError) as exc:
+        print(f"evaluate: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps({k: doc[k] for k in ("task", "method", "n", "ni_mean", "ni_std", "success_rate")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

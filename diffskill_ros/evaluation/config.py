@@ -1,0 +1,88 @@
+"""Evaluation settings (one frozen dataclass; ``python -m diffskill_ros.evaluate`` builds it)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig
+
+#: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).
+MAIN_METHODS = ("diffskill", "trajopt_oracle", "bc", "sac", "td3")
+ABLATION_METHODS = ("single_tool_a", "single_tool_b", "no_discrete_planning", "direct_execution_random",
+                    "direct_execution_oracle")
+METHODS = MAIN_METHODS + ABLATION_METHODS
+METHOD_NOTES = {
+    "diffskill": "exhaustive K^H tool-sequence search + Adam subgoals, skill policies toward decoded subgoals",
+    "trajopt_oracle": "gradient trajectory optimisation of all tools from the full simulator state (oracle)",
+    "bc": "one goal-conditioned BC policy over all tools, toward the final goal, H*T steps",
+    "sac": "SAC (diffskill_ros.rl) toward the final goal, H*T steps",
+    "td3": "TD3 (diffskill_ros.rl) toward the final goal, H*T steps",
+    "single_tool_a": "DiffSkill planning restricted to the sequence (a, ..., a), a = first tool",
+    "single_tool_b": "DiffSkill planning restricted to the sequence (b, ..., b), b = second tool",
+    "no_discrete_planning": "no sequence search: a random tool sequence (seeded), subgoals optimised for it",
+    "direct_execution_random": "no subgoals: a random tool sequence, each skill toward the final goal",
+    "direct_execution_oracle": "no subgoals: the task's skill order (YAML), each skill toward the final goal",
+}
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation run: a method on the first n configurations of a split.
+
+    Args:
+        task: task name.
+        method: one of :data:`METHODS`.
+        configs: number of configurations (indices 0..configs-1 of the split).
+        split: configuration split ('test').
+        seed: configuration generator seed (and the seed of random tool sequences).
+        profile: simulator profile ('cpu'; 'tiny' for tests).
+        models: training run directory (default ``models/<task>`` of the repository).
+        out: output directory (tables, figures, videos).
+        through_ros: run each episode through sim_node + planner_node + policy_node in lockstep.
+        planner: planner settings (horizon 0 = the task's num_stages).
+        executor: skill execution settings.
+        threads: torch CPU threads (planning results depend on it; both paths use the same).
+        metric_seed: seed of the metric's fixed 500-particle subsamples.
+        ni_every: normalized improvement is evaluated every this many steps (plus at each skill's
+            end and the last step); a Sinkhorn evaluation costs ~0.1-0.2 s.
+        figure: write the plan figure per episode.
+        video: write the MP4 per episode.
+        fps: video frame rate.
+        oracle_iterations: trajopt_oracle Adam iterations (None = its reference budget).
+        rl_run: sac/td3 run directory (default ``<models>/<method>``).
+    """
+
+    task: str = "LiftSpread"
+    method: str = "diffskill"
+    configs: int = 20
+    split: str = "test"
+    seed: int = 0
+    profile: str = "cpu"
+    models: str | None = None
+    out: str = "out/eval"
+    through_ros: bool = False
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    threads: int = 1
+    metric_seed: int = 0
+    ni_every: int = 10
+    figure: bool = True
+    video: bool = True
+    fps: int = 10
+    oracle_iterations: int | None = None
+    rl_run: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {list(METHODS)}, got {self.method!r}")
+        if self.configs < 1 or self.threads < 1 or self.ni_every < 1 or self.fps < 1:
+            raise ValueError(f"need configs, threads, ni_every, fps >= 1; got {self}")
+        if self.through_ros and self.method != "diffskill":
+            raise ValueError("--through-ros runs the DiffSkill planner and policy nodes: method must be 'diffskill'")
+
+    def models_dir(self) -> Path:
+        """The models' run directory."""
+        if self.models:
+            return Path(self.models)
+        return Path(__file__).resolve().parents[2] / "models" / self.task
