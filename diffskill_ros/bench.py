@@ -138,9 +138,10 @@ def _delegate(module: str, fn: str, **kwargs) -> dict[str, Any]:
 BENCHES: dict[str, Callable[[argparse.Namespace], Any]] = {
     "sim": lambda a: [bench_sim(t, a.profile, compile_times=not a.no_compile) for t in a.tasks],
     "render": lambda a: _delegate("diffskill_ros.render.renderer", "bench_render"),
-    "trajopt": lambda a: [_delegate("diffskill_ros.trajopt", "bench_trajopt", task=t) for t in a.tasks],
-    "train": lambda a: _delegate("diffskill_ros.train", "bench_train"),
-    "gym": lambda a: _delegate("diffskill_ros.rl", "bench_gym"),
+    "trajopt": lambda a: [_delegate("diffskill_ros.trajopt.bench", "bench_trajopt", task=t, profile=a.profile)
+                          for t in a.tasks],
+    "train": lambda a: _delegate("diffskill_ros.train.bench", "bench_train"),
+    "gym": lambda a: _delegate("diffskill_ros.rl.bench", "bench_gym", task=a.task, profile=a.profile),
     "ros": lambda a: _delegate("ros_tools.bench", "ros_benchmark"),
     "planner": lambda a: _delegate("diffskill_ros.planning", "bench_planner"),
     "policy": lambda a: _delegate("diffskill_ros.planning", "bench_policy"),

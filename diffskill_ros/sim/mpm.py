@@ -254,22 +254,50 @@ class MPMSolver:
 
     # ------------------------------------------------------------------ forward kernels
 
+    @ti.func
+    def _compute_F_tmp_at(self, s, p):
+        self.F_tmp[s, p] = (ti.Matrix.identity(self.real, 3) + self._dt * self.C[s, p]) @ self.F[s, p]
+
     @ti.kernel
     def compute_F_tmp(self, s: ti.i32, n: ti.i32):
         """F_tmp = (I + dt C) F."""
         ti.loop_config(serialize=self._serial)
         for p in range(n):
-            self.F_tmp[s, p] = (ti.Matrix.identity(self.real, 3) + self._dt * self.C[s, p]) @ self.F[s, p]
+            self._compute_F_tmp_at(s, p)
+
+    @ti.func
+    def _svd_at(self, s, p):
+        U, S, V = ti.svd(self.F_tmp[s, p], self.real)
+        self.U[s, p] = U
+        self.V[s, p] = V
+        self.sig[s, p] = ti.Vector([S[0, 0], S[1, 1], S[2, 2]])
 
     @ti.kernel
     def svd(self, s: ti.i32, n: ti.i32):
         """F_tmp = U diag(sig) V^T (forward only; its adjoint is :meth:`svd_grad`)."""
         ti.loop_config(serialize=self._serial)
         for p in range(n):
-            U, S, V = ti.svd(self.F_tmp[s, p], self.real)
-            self.U[s, p] = U
-            self.V[s, p] = V
-            self.sig[s, p] = ti.Vector([S[0, 0], S[1, 1], S[2, 2]])
+            self._svd_at(s, p)
+
+    @ti.func
+    def _plasticity_stress_at(self, s, p):
+        sig = self.sig[s, p]
+        eps = ti.log(ti.max(sig, self._min_sig))
+        eps_hat = eps - (eps[0] + eps[1] + eps[2]) / 3.0
+        nrm = eps_hat.norm(1e-20)
+        # Branch-free return mapping (autodiff-friendly): shrink the deviator by max(dgamma, 0).
+        dgamma = nrm - self._yield / (2.0 * self._mu)
+        sig_new = ti.exp(eps - (ti.max(dgamma, 0.0) / nrm) * eps_hat)
+        U = self.U[s, p]
+        V = self.V[s, p]
+        F_new = U @ ti.Matrix([[sig_new[0], 0.0, 0.0], [0.0, sig_new[1], 0.0], [0.0, 0.0, sig_new[2]]]) @ V.transpose()
+        self.F[s + 1, p] = F_new
+        R = U @ V.transpose()
+        J = sig_new[0] * sig_new[1] * sig_new[2]
+        tau = 2.0 * self._mu * (F_new - R) @ F_new.transpose() + \
+            ti.Matrix.identity(self.real, 3) * self._lam * J * (J - 1.0)
+        self.affine[s, p] = (-self._dt * self._p_vol * 4.0 * self._inv_dx * self._inv_dx) * tau + \
+            self._p_mass * self.C[s, p]
 
     @ti.kernel
     def plasticity_stress(self, s: ti.i32, n: ti.i32):
@@ -282,31 +310,19 @@ class MPMSolver:
         """
         ti.loop_config(serialize=self._serial)
         for p in range(n):
-            sig = self.sig[s, p]
-            eps = ti.log(ti.max(sig, self._min_sig))
-            eps_hat = eps - (eps[0] + eps[1] + eps[2]) / 3.0
-            nrm = eps_hat.norm(1e-20)
-            # Branch-free return mapping (autodiff-friendly): shrink the deviator by max(dgamma, 0).
-            dgamma = nrm - self._yield / (2.0 * self._mu)
-            sig_new = ti.exp(eps - (ti.max(dgamma, 0.0) / nrm) * eps_hat)
-            U = self.U[s, p]
-            V = self.V[s, p]
-            F_new = U @ ti.Matrix([[sig_new[0], 0.0, 0.0], [0.0, sig_new[1], 0.0], [0.0, 0.0, sig_new[2]]]) @ V.transpose()
-            self.F[s + 1, p] = F_new
-            R = U @ V.transpose()
-            J = sig_new[0] * sig_new[1] * sig_new[2]
-            tau = 2.0 * self._mu * (F_new - R) @ F_new.transpose() + \
-                ti.Matrix.identity(self.real, 3) * self._lam * J * (J - 1.0)
-            self.affine[s, p] = (-self._dt * self._p_vol * 4.0 * self._inv_dx * self._inv_dx) * tau + \
-                self._p_mass * self.C[s, p]
+            self._plasticity_stress_at(s, p)
+
+    @ti.func
+    def _clear_grid_at(self, s, I):
+        self.grid_mv[s, I] = ti.Vector([0.0, 0.0, 0.0])
+        self.grid_m[s, I] = 0.0
 
     @ti.kernel
     def clear_grid(self, s: ti.i32):
         """Zero the grid of substep s."""
         ti.loop_config(serialize=self._serial)
         for I in ti.grouped(ti.ndrange(*self._shape)):
-            self.grid_mv[s, I] = ti.Vector([0.0, 0.0, 0.0])
-            self.grid_m[s, I] = 0.0
+            self._clear_grid_at(s, I)
 
     @ti.func
     def _stencil(self, xp):
@@ -315,21 +331,25 @@ class MPMSolver:
         fx = Xp - ti.cast(base, self.real)
         return base, fx
 
+    @ti.func
+    def _p2g_at(self, s, p):
+        base, fx = self._stencil(self.x[s, p])
+        w, _ = _bspline(fx)
+        mv = self._p_mass * self.v[s, p]
+        A = self.affine[s, p]
+        for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
+            off = ti.Vector([i, j, k])
+            dpos = (ti.cast(off, self.real) - fx) * self._dx
+            weight = w[i][0] * w[j][1] * w[k][2]
+            self.grid_mv[s, base + off] += weight * (mv + A @ dpos)
+            self.grid_m[s, base + off] += weight * self._p_mass
+
     @ti.kernel
     def p2g(self, s: ti.i32, n: ti.i32):
         """Scatter mass and APIC momentum of substep s to the grid (27 nodes per particle)."""
         ti.loop_config(serialize=self._serial)
         for p in range(n):
-            base, fx = self._stencil(self.x[s, p])
-            w, _ = _bspline(fx)
-            mv = self._p_mass * self.v[s, p]
-            A = self.affine[s, p]
-            for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
-                off = ti.Vector([i, j, k])
-                dpos = (ti.cast(off, self.real) - fx) * self._dx
-                weight = w[i][0] * w[j][1] * w[k][2]
-                self.grid_mv[s, base + off] += weight * (mv + A @ dpos)
-                self.grid_m[s, base + off] += weight * self._p_mass
+            self._p2g_at(s, p)
 
     @ti.func
     def _collide(self, s, c: ti.template(), xw, v, grad_m):
@@ -375,59 +395,85 @@ class MPMSolver:
         e = ti.Vector.unit(3, d, ti.i32)
         return self.grid_m[s, ti.min(I + e, ti.Vector(self._shape) - 1)] - self.grid_m[s, ti.max(I - e, 0)]
 
+    @ti.func
+    def _grid_op_at(self, s, I):
+        m = self.grid_m[s, I]
+        v_out = ti.Vector([0.0, 0.0, 0.0])
+        if m > 1e-12:
+            v = self.grid_mv[s, I] / m + self._dt * ti.Vector(self._gravity)
+            xw = ti.Vector(self._origin) + ti.cast(I, self.real) * self._dx
+            grad_m = ti.Vector([self._mass_diff(s, I, 0), self._mass_diff(s, I, 1), self._mass_diff(s, I, 2)])
+            for c in ti.static(range(self.K)):
+                v = self._collide(s, c, xw, v, grad_m)
+            # Floor: Coulomb friction on the tangential velocity, no penetration.
+            if xw[1] < self._floor and v[1] < 0:
+                if ti.static(self._ground_mu >= 10.0):
+                    v = ti.Vector([0.0, 0.0, 0.0])
+                else:
+                    vn = v[1]
+                    vt = ti.Vector([v[0], 0.0, v[2]])
+                    vt_norm = vt.norm(1e-20)
+                    v = vt * (ti.max(0.0, vt_norm + self._ground_mu * vn) / vt_norm)
+            # Slip walls on the grid's x/z faces and top: zero the outward component.
+            for d in ti.static((0, 2)):
+                if xw[d] < self._origin[d] + self._margin and v[d] < 0:
+                    v[d] = 0.0
+                if xw[d] > self._hi[d] - self._margin and v[d] > 0:
+                    v[d] = 0.0
+            if xw[1] > self._hi[1] - self._margin and v[1] > 0:
+                v[1] = 0.0
+            v_out = v
+        self.grid_v[s, I] = v_out
+
     @ti.kernel
     def grid_op(self, s: ti.i32):
         """Grid update: momentum -> velocity, gravity, tool contact, floor friction, slip walls."""
         ti.loop_config(serialize=self._serial)
         for I in ti.grouped(ti.ndrange(*self._shape)):
-            m = self.grid_m[s, I]
-            v_out = ti.Vector([0.0, 0.0, 0.0])
-            if m > 1e-12:
-                v = self.grid_mv[s, I] / m + self._dt * ti.Vector(self._gravity)
-                xw = ti.Vector(self._origin) + ti.cast(I, self.real) * self._dx
-                grad_m = ti.Vector([self._mass_diff(s, I, 0), self._mass_diff(s, I, 1), self._mass_diff(s, I, 2)])
-                for c in ti.static(range(self.K)):
-                    v = self._collide(s, c, xw, v, grad_m)
-                # Floor: Coulomb friction on the tangential velocity, no penetration.
-                if xw[1] < self._floor and v[1] < 0:
-                    if ti.static(self._ground_mu >= 10.0):
-                        v = ti.Vector([0.0, 0.0, 0.0])
-                    else:
-                        vn = v[1]
-                        vt = ti.Vector([v[0], 0.0, v[2]])
-                        vt_norm = vt.norm(1e-20)
-                        v = vt * (ti.max(0.0, vt_norm + self._ground_mu * vn) / vt_norm)
-                # Slip walls on the grid's x/z faces and top: zero the outward component.
-                for d in ti.static((0, 2)):
-                    if xw[d] < self._origin[d] + self._margin and v[d] < 0:
-                        v[d] = 0.0
-                    if xw[d] > self._hi[d] - self._margin and v[d] > 0:
-                        v[d] = 0.0
-                if xw[1] > self._hi[1] - self._margin and v[1] > 0:
-                    v[1] = 0.0
-                v_out = v
-            self.grid_v[s, I] = v_out
+            self._grid_op_at(s, I)
+
+    @ti.func
+    def _g2p_at(self, s, p):
+        base, fx = self._stencil(self.x[s, p])
+        w, _ = _bspline(fx)
+        new_v = ti.Vector([0.0, 0.0, 0.0])
+        new_C = ti.Matrix.zero(self.real, 3, 3)
+        for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
+            off = ti.Vector([i, j, k])
+            dpos = ti.cast(off, self.real) - fx
+            g_v = self.grid_v[s, base + off]
+            weight = w[i][0] * w[j][1] * w[k][2]
+            new_v += weight * g_v
+            new_C += (4.0 * self._inv_dx * weight) * g_v.outer_product(dpos)
+        self.v[s + 1, p] = new_v
+        self.C[s + 1, p] = new_C
+        xn = self.x[s, p] + self._dt * new_v
+        self.x[s + 1, p] = ti.min(ti.max(xn, ti.Vector(self._lo_clamp)), ti.Vector(self._hi_clamp))
 
     @ti.kernel
     def g2p(self, s: ti.i32, n: ti.i32):
         """Gather velocity and APIC C from the grid; advect; clamp to the grid interior."""
         ti.loop_config(serialize=self._serial)
         for p in range(n):
-            base, fx = self._stencil(self.x[s, p])
-            w, _ = _bspline(fx)
-            new_v = ti.Vector([0.0, 0.0, 0.0])
-            new_C = ti.Matrix.zero(self.real, 3, 3)
-            for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
-                off = ti.Vector([i, j, k])
-                dpos = ti.cast(off, self.real) - fx
-                g_v = self.grid_v[s, base + off]
-                weight = w[i][0] * w[j][1] * w[k][2]
-                new_v += weight * g_v
-                new_C += (4.0 * self._inv_dx * weight) * g_v.outer_product(dpos)
-            self.v[s + 1, p] = new_v
-            self.C[s + 1, p] = new_C
-            xn = self.x[s, p] + self._dt * new_v
-            self.x[s + 1, p] = ti.min(ti.max(xn, ti.Vector(self._lo_clamp)), ti.Vector(self._hi_clamp))
+            self._g2p_at(s, p)
+
+    @ti.kernel
+    def _run_fused(self, n: ti.i32):
+        # One launch per action step: the substep loop is serial, so the phases run in order.
+        ti.loop_config(serialize=True)
+        for s in range(self.S):
+            for p in range(n):
+                self._compute_F_tmp_at(s, p)
+                self._svd_at(s, p)
+                self._plasticity_stress_at(s, p)
+            for I in ti.grouped(ti.ndrange(*self._shape)):
+                self._clear_grid_at(s, I)
+            for p in range(n):
+                self._p2g_at(s, p)
+            for I in ti.grouped(ti.ndrange(*self._shape)):
+                self._grid_op_at(s, I)
+            for p in range(n):
+                self._g2p_at(s, p)
 
     def substep(self, s: int) -> None:
         """Advance frame s -> s+1."""
@@ -441,7 +487,14 @@ class MPMSolver:
         self.g2p(s, n)
 
     def run(self) -> None:
-        """Run all S substeps of one action step: frame 0 -> frame S."""
+        """Run all S substeps of one action step: frame 0 -> frame S.
+
+        Serial solvers run the whole step in one fused kernel (the same funcs as the per-phase
+        kernels that the backward pass replays); parallel ones launch each phase.
+        """
+        if self._serial:
+            self._run_fused(self.n)
+            return
         for s in range(self.S):
             self.substep(s)
 
