@@ -75,12 +75,7 @@ def score_frames(task, configuration, frames: list[Frame], cfg: EvalConfig) -> t
 
 def plan_summary(plan, names: tuple[str, ...]) -> dict[str, Any]:
     """JSON-ready summary of a :class:`~diffskill_ros.planning.PlanResult` (``/plan`` carries the same)."""
-    return {"skills": [names[k] for k in plan.tools], "tool_ids": list(plan.tools), "score": plan.score,
-            "feasibility": [float(f) for f in plan.feasibility], "predicted_reward": plan.reward,
-            "planning_time_s": plan.planning_time_s, "planning_s_per_sequence": plan.time_per_sequence_s,
-            "dtype": plan.dtype, "latents": plan.latents.tolist(),
-            "sequences": [{"skills": [names[k] for k in s.tools], "score": s.score,
-                           "planning_time_s": s.planning_time_s} for s in plan.sequences]}
+    return plan.summary(names)
 
 
 class EpisodeRunner:

@@ -30,7 +30,9 @@ def render_tables(summary: dict[str, dict[str, Any]]) -> str:
     """Markdown: Table 1 (methods x tasks) and the ablation table, from ``{task: {method: aggregate}}``."""
     tasks = sorted(summary)
     out = ["# Evaluation", "", "Cells: normalized improvement mean ± std / success rate (n episodes).", ""]
-    for title, methods in (("Table 1: methods", MAIN_METHODS), ("Ablations", ABLATION_METHODS)):
+    known = set(MAIN_METHODS) | set(ABLATION_METHODS)
+    other = sorted({m for t in tasks for m in summary[t]} - known)  # e.g. diffskill_ros (through ROS)
+    for title, methods in (("Table 1: methods", MAIN_METHODS + tuple(other)), ("Ablations", ABLATION_METHODS)):
         present = [m for m in methods if any(m in summary[t] for t in tasks)]
         if not present:
             continue
@@ -41,7 +43,8 @@ def render_tables(summary: dict[str, dict[str, Any]]) -> str:
             out.append("| paper DiffSkill | " + " | ".join(
                 f"{PAPER[t][0]:.2f} / {100 * PAPER[t][1]:.0f}%" if t in PAPER else "-" for t in tasks) + " |")
         out.append("")
-    out += ["## Methods", ""] + [f"- `{m}`: {METHOD_NOTES[m]}" for m in MAIN_METHODS + ABLATION_METHODS] + [""]
+    out += ["## Methods", ""] + [f"- `{m}`: {METHOD_NOTES[m]}" for m in MAIN_METHODS + ABLATION_METHODS]
+    out += ["- `<method>_ros`: the same episodes run through sim_node + planner_node + policy_node (lockstep)", ""]
     return "\n".join(out)
 
 

@@ -90,6 +90,15 @@ class PlanResult:
         """Mean planning wall time per tool sequence, seconds."""
         return self.planning_time_s / max(len(self.sequences), 1)
 
+    def summary(self, names: Sequence[str]) -> dict:
+        """JSON-ready summary (what ``/plan`` carries besides its id and stamps); ``names[k]`` = tool k."""
+        return {"skills": [names[k] for k in self.tools], "tool_ids": list(self.tools), "score": self.score,
+                "feasibility": [float(f) for f in self.feasibility], "predicted_reward": self.reward,
+                "planning_time_s": self.planning_time_s, "planning_s_per_sequence": self.time_per_sequence_s,
+                "dtype": self.dtype, "latents": self.latents.tolist(),
+                "sequences": [{"skills": [names[k] for k in s.tools], "score": s.score,
+                               "planning_time_s": s.planning_time_s} for s in self.sequences]}
+
 
 def score_terms(feas: torch.Tensor, reward: torch.Tensor, cfg: PlannerConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """(score (B,), loss (B,)) from feasibilities (B, H) and rewards (B,) (module docstring)."""

@@ -1,0 +1,92 @@
+"""Config dataclasses <-> flat ROS parameter names and values (no rclpy needed).
+
+Nested dataclass fields flatten to dotted names (``planner.n_seeds``), which a params YAML can
+write nested. Tuples become lists. Nodes declare one parameter per flattened field with
+:func:`dataclass_to_parameters` and rebuild the frozen config with :func:`parameters_to_dataclass`,
+so the dataclass stays the one source of defaults and checks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from typing import Any, Mapping
+
+from msgs_adapters.errors import AdapterError
+
+
+def _fields(cls: type) -> list[tuple[dataclasses.Field, Any]]:
+    hints = typing.get_type_hints(cls)
+    return [(f, hints[f.name]) for f in dataclasses.fields(cls)]
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    raise AdapterError(f"field {f.name} has no default; every node parameter needs one")
+
+
+def dataclass_to_parameters(obj: Any, prefix: str = "") -> dict[str, Any]:
+    """{dotted name: value} of a dataclass instance or class (its defaults); tuples -> lists.
+
+    Optional fields whose value is None are skipped (ROS parameters need a type).
+    """
+    out: dict[str, Any] = {}
+    for f, hint in _fields(obj if isinstance(obj, type) else type(obj)):
+        v = _default(f) if isinstance(obj, type) else getattr(obj, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(v):
+            out.update(dataclass_to_parameters(v, name + "."))
+        elif v is not None:
+            out[name] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def _coerce(name: str, value: Any, default: Any) -> Any:
+    want = type(default)
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if want is tuple:
+        return tuple(value)
+    if default is not None and type(value) is not want:
+        raise AdapterError(f"parameter {name} must be {want.__name__}, got {value!r}")
+    return value
+
+
+def parameters_to_dataclass(cls: type, values: Mapping[str, Any], prefix: str = "") -> Any:
+    """Build ``cls`` from {dotted name: value} (missing names keep their defaults).
+
+    Raises:
+        AdapterError: a value of the wrong type.
+        ValueError: the dataclass's own checks reject the values.
+    """
+    kw: dict[str, Any] = {}
+    for f, _hint in _fields(cls):
+        name = f"{prefix}{f.name}"
+        default = _default(f)
+        if dataclasses.is_dataclass(default):
+            kw[f.name] = parameters_to_dataclass(type(default), values, name + ".")
+        elif name in values:
+            kw[f.name] = _coerce(name, values[name], default)
+    return cls(**kw)
+
+
+def declare_dataclass(node: Any, cls: type, prefix: str = "") -> Any:
+    """Declare every field of ``cls`` as a parameter on ``node`` and return the built config.
+
+    Args:
+        node: an rclpy Node (duck-typed: ``declare_parameter`` and ``get_parameter``).
+        cls: the config dataclass (defaults = parameter defaults).
+        prefix: name prefix.
+
+    Raises:
+        AdapterError, ValueError: as :func:`parameters_to_dataclass`.
+    """
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    names = dataclass_to_parameters(cls, prefix)
+    for name, default in names.items():
+        node.declare_parameter(name, default, ParameterDescriptor(dynamic_typing=isinstance(default, float)))
+    return parameters_to_dataclass(cls, {n: node.get_parameter(n).value for n in names}, prefix)

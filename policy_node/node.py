@@ -1,0 +1,354 @@
+"""PolicyNode (lifecycle): executes the latest plan with the per-tool skill policies.
+
+Configure loads the task and models and creates the topics and services; activate allows
+execution. ``/policy/start`` executes the latest ``/plan`` once its subgoal images are in;
+``/policy/stop``, a stale observation (realtime) or a new plan stop every tool. The command
+sequence is :class:`diffskill_ros.planning.SkillExecutor`'s, exactly as in process:
+
+- realtime: a timer at ``control_rate`` sends one command per period (TwistStamped to the
+  active tool only, plus its gap velocity for a gripper; ``/sim/reset_tools`` between skills);
+- lockstep: after each command the node calls ``/sim/step`` (once the twist is acknowledged, so
+  the simulator always applies it first) and acts again on the next observation, so runs are
+  deterministic.
+
+Inputs are only what a real robot has: colour + aligned depth images, tool poses, plan topics.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, TwistStamped
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import Node as LifecycleNode
+from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
+from sensor_msgs.msg import Image
+from std_msgs.msg import Float64, Header, String
+from std_srvs.srv import Trigger
+
+import msgs_adapters as ma
+from diffskill_ros.planning import ExecutorConfig
+from msgs_adapters.params import declare_dataclass
+from policy_node.observations import Observations
+
+COLOR = "camera/camera/color/image_raw"
+DEPTH = "camera/camera/aligned_depth_to_color/image_raw"
+
+
+@dataclass(frozen=True)
+class PolicyNodeConfig:
+    """policy_node parameters (``executor.*`` are :class:`~diffskill_ros.planning.ExecutorConfig`).
+
+    Args:
+        task: task name (tools, action scales).
+        models: training run directory ('' = the bundled ``models/<task>``).
+        mode: 'realtime' (timer at control_rate) or 'lockstep' (drives /sim/step).
+        control_rate: commands per second, Hz (also sets the twist = action * scale * rate).
+        stale_timeout: realtime: stop all tools when the newest observation is older, s (wall).
+        lockstep_timeout: lockstep: give up when a step's observation takes longer, s.
+        auto_execute: execute every new plan without /policy/start.
+        autostart: configure and activate at start-up (no lifecycle manager needed).
+        sensor_qos: 'sensor_data' (best effort, the contract) or 'reliable' (lockstep runs).
+        world_frame: frame id of the twists.
+        threads: torch CPU threads.
+        max_skills: subgoal topics subscribed (/plan/subgoal_1..max_skills).
+        executor: skill execution settings.
+    """
+
+    task: str = "LiftSpread"
+    models: str = ""
+    mode: str = "realtime"
+    control_rate: float = 20.0
+    stale_timeout: float = 0.5
+    lockstep_timeout: float = 60.0
+    auto_execute: bool = False
+    autostart: bool = True
+    sensor_qos: str = "sensor_data"
+    world_frame: str = "world"
+    threads: int = 1
+    max_skills: int = 3
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("realtime", "lockstep") or self.sensor_qos not in ("sensor_data", "reliable"):
+            raise ValueError(f"mode must be realtime|lockstep and sensor_qos sensor_data|reliable, got {self}")
+        if self.control_rate <= 0 or self.stale_timeout <= 0 or self.max_skills < 1:
+            raise ValueError("need control_rate > 0, stale_timeout > 0, max_skills >= 1")
+
+
+class PolicyNode(LifecycleNode):
+    """See the module docstring."""
+
+    def __init__(self) -> None:
+        super().__init__("policy_node")
+        self.config = declare_dataclass(self, PolicyNodeConfig)
+        self.models = None
+        self.active, self.state, self.reason = False, "unconfigured", ""
+        self.plan, self.subgoals, self.skills, self.start_requested = None, {}, None, False
+        self.busy_since: float | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        """Load task + models, create topics and services: SUCCESS -> inactive, FAILURE -> unconfigured."""
+        cfg = self.config
+        try:
+            from pathlib import Path
+
+            import torch
+
+            from diffskill_ros.models import load_skill_models
+            from diffskill_ros.tasks import load_task
+            torch.set_num_threads(cfg.threads)
+            self.task = load_task(cfg.task)
+            self.models = load_skill_models(cfg.models or Path(__file__).resolve().parents[1] / "models" / cfg.task)
+        except Exception as exc:  # noqa: BLE001 - any load error fails the transition with its reason
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self.tools = {t.name: t for t in self.task.actuated_tools}
+        self.slices = self.task.action_slices()
+        sensor = qos_profile_sensor_data if cfg.sensor_qos == "sensor_data" else QoSProfile(depth=10)
+        latched, q = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL), QoSProfile(depth=10)
+        self.obs = Observations(list(self.tools))
+        subs = [self.create_subscription(Image, COLOR, lambda m: self._on_obs("color", m), sensor),
+                self.create_subscription(Image, DEPTH, lambda m: self._on_obs("depth", m), sensor),
+                self.create_subscription(String, "plan", self.plan_callback, latched)]
+        subs += [self.create_subscription(PoseStamped, f"tools/{t}/pose", lambda m, t=t: self._on_obs(t, m), sensor)
+                 for t in self.tools]
+        for i in range(1, cfg.max_skills + 1):
+            for kind in ("color", "depth"):
+                subs.append(self.create_subscription(Image, f"plan/subgoal_{i}/{kind}/image_raw",
+                                                     lambda m, i=i, k=kind: self.subgoal_callback(i, k, m), latched))
+        self.twist_pubs = {t: self.create_publisher(TwistStamped, f"tools/{t}/delta_twist_cmds", q) for t in self.tools}
+        self.gap_pubs = {t: self.create_publisher(Float64, f"tools/{t}/gap_velocity_cmds", q)
+                         for t, s in self.tools.items() if "gap" in s.action.names}
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", q)
+        self._services = [self.create_service(Trigger, "policy/start", self.start_callback),
+                         self.create_service(Trigger, "policy/stop", self.stop_callback)]
+        self.step_client = self.create_client(Trigger, "sim/step")
+        self.reset_client = self.create_client(Trigger, "sim/reset_tools")
+        self.timer = self.create_timer(1.0 / cfg.control_rate, self.timer_callback)
+        self._subs = subs
+        self._set_state("idle")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        """Allow execution."""
+        self.active = True
+        return super().on_activate(state)
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        """Stop all tools and pause."""
+        self._abort("deactivated")
+        self.active = False
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        """Free the models (topics stay until shutdown)."""
+        self._abort("cleanup")
+        self.models = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        """Stop all tools."""
+        if self.models is not None:
+            self._abort("shutdown")
+        return TransitionCallbackReturn.SUCCESS
+
+    # ------------------------------------------------------------------ inputs
+    def _on_obs(self, key: str, msg) -> None:
+        self.obs.add(key, msg)
+        if self.config.mode == "lockstep":
+            self._pump()
+
+    def plan_callback(self, msg: String) -> None:
+        """A new plan: stop any execution of the previous one."""
+        try:
+            plan = ma.string_to_plan(msg, required=("plan_id", "stamp_ns", "tool_ids", "skills"))
+        except ma.AdapterError as exc:
+            self.get_logger().error(f"ignoring /plan: {exc}")
+            return
+        if self.plan is not None and (plan["plan_id"], plan["stamp_ns"]) == (self.plan["plan_id"], self.plan["stamp_ns"]):
+            return
+        if self.skills is not None:
+            self._abort("plan changed")
+        self.plan, self.start_requested = plan, self.config.auto_execute
+        self._maybe_start()
+
+    def subgoal_callback(self, i: int, kind: str, msg: Image) -> None:
+        """A decoded subgoal image (latched)."""
+        arr = ma.depth_image_to_metres(msg) if kind == "depth" else ma.image_to_numpy(msg, "rgb8")
+        self.subgoals[(i, kind)] = (ma.time_to_nanoseconds(msg.header.stamp), arr)
+        self._maybe_start()
+
+    def start_callback(self, request, response):
+        """/policy/start: execute the latest plan (as soon as its subgoal images are in)."""
+        if not self.active or self.plan is None:
+            response.success = False
+            response.message = "not active" if not self.active else "no plan received yet"
+            return response
+        self.start_requested = True
+        started = self._maybe_start()
+        response.success = True
+        response.message = f"{'executing' if started else 'waiting for the subgoal images of'} plan {self.plan['plan_id']}"
+        return response
+
+    def stop_callback(self, request, response):
+        """/policy/stop: stop all tools."""
+        self._abort("stop requested")
+        self.start_requested = False
+        response.success, response.message = True, "all tools stopped"
+        return response
+
+    # ------------------------------------------------------------------ execution
+    def _maybe_start(self) -> bool:
+        if not (self.active and self.start_requested and self.plan is not None and self.skills is None):
+            return False
+        from diffskill_ros.planning import SkillExecutor, models_policy
+        H, stamp = len(self.plan["tool_ids"]), self.plan["stamp_ns"]
+        got = [self.subgoals.get((i, k)) for i in range(1, H + 1) for k in ("color", "depth")]
+        if any(g is None or g[0] != stamp for g in got):
+            return False
+        m = self.models
+        goals = [m.observation(got[2 * i][1], got[2 * i + 1][1])[None] for i in range(H)]
+        tool_ids = [m.tool_id(name) for name in self.plan["skills"]]
+        self.skills = SkillExecutor(models_policy(m), tool_ids, goals, self.task.action_dim, self.config.executor)
+        self.start_requested, self.busy_since = False, None
+        self._set_state("executing")
+        self._pump()
+        return True
+
+    def timer_callback(self) -> None:
+        """Realtime: one command per period. Both modes: the lockstep watchdog."""
+        cfg = self.config
+        if self.skills is None:
+            return
+        if cfg.mode == "lockstep":
+            if self.busy_since is not None and time.monotonic() - self.busy_since > cfg.lockstep_timeout:
+                self._abort(f"no observation {cfg.lockstep_timeout:g} s after a step", level="ERROR")
+            return
+        if self.busy_since is not None:
+            return
+        if self.obs.age() > cfg.stale_timeout:
+            self._abort("stale observation", level="WARN")
+            return
+        self._pump()
+
+    def _pump(self) -> None:
+        """Issue commands until one has to wait (lockstep) or one per call (realtime)."""
+        while self.skills is not None and self.busy_since is None:
+            obs = None
+            if self.skills.needs_observation:
+                latest = self.obs.fresh() if self.config.mode == "lockstep" else self.obs.latest()
+                if latest is None:
+                    return
+                obs = self.models.observation(latest["color"], latest["depth"])[None]
+            cmd = self.skills.next(obs)
+            self._apply(cmd)
+            if self.config.mode == "realtime":
+                return
+
+    def _apply(self, cmd) -> None:
+        lockstep = self.config.mode == "lockstep"
+        if cmd.kind == "finished":
+            self.skills = None
+            if not lockstep:
+                self._stop_tools()
+            self._set_state("finished")
+            return
+        name = self.models.config.action_tools[cmd.tool]
+        if cmd.kind == "reset_tools":
+            if not lockstep:
+                self._stop_tools()
+            self._call(self.reset_client)
+            return
+        a = cmd.action[self.slices[name]]
+        if cmd.kind == "act" or not lockstep:
+            self._send(name, a)
+        if lockstep:
+            self._call(self.step_client)
+
+    def _send(self, name: str, a: np.ndarray) -> None:
+        spec = self.tools[name]
+        quat = self.obs.tool_quat(name)
+        header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self.config.world_frame)
+        period = 1.0 / self.config.control_rate
+        pubs = [self.twist_pubs[name]]
+        pubs[0].publish(ma.action_to_twist(a, spec, period, quat, header, msg_cls=TwistStamped))
+        if name in self.gap_pubs:
+            gap = a[list(spec.action.names).index("gap")]
+            self.gap_pubs[name].publish(Float64(data=ma.action_to_gap_velocity(gap, spec, period)))
+            pubs.append(self.gap_pubs[name])
+        if self.config.mode == "lockstep":  # the sim must hold the command before /sim/step arrives
+            for p in pubs:
+                p.wait_for_all_acked(Duration(seconds=5.0))
+
+    def _stop_tools(self) -> None:
+        for name in self.tools:
+            self._send(name, np.zeros(self.tools[name].action.dim))
+
+    def _call(self, client) -> None:
+        if not client.service_is_ready() and not client.wait_for_service(timeout_sec=5.0):
+            self._abort(f"service {client.srv_name} not available", level="ERROR")
+            return
+        self.obs.mark_all_seen()
+        self.busy_since = time.monotonic()
+        client.call_async(Trigger.Request()).add_done_callback(self._on_response)
+
+    def _on_response(self, future) -> None:
+        r = future.result()
+        if r is None or not r.success:
+            self._abort(f"simulator call failed: {getattr(r, 'message', 'no response')}", level="ERROR")
+            return
+        self.busy_since = None
+        if self.config.mode == "lockstep":
+            self._pump()
+
+    def _abort(self, reason: str, level: str = "OK") -> None:
+        if self.models is not None and self.config.mode == "realtime":
+            self._stop_tools()
+        was = self.skills is not None
+        self.skills, self.busy_since = None, None
+        if was or level != "OK":
+            self._set_state("stopped", reason, level)
+
+    def _set_state(self, state: str, reason: str = "", level: str = "OK") -> None:
+        self.state, self.reason = state, reason
+        ex = self.skills
+        values = {"state": state, "reason": reason, "plan_id": (self.plan or {}).get("plan_id", -1),
+                  "skill": ex.skill if ex else -1, "policy_ms": float(np.median(ex.inference_ms)) if ex and ex.inference_ms else 0.0}
+        self.get_logger().info(f"{state}{': ' + reason if reason else ''}")
+        status = ma.diagnostic_status("policy_node: execution", level, state + (f": {reason}" if reason else ""),
+                                      values, "diffskill_policy")
+        self.diag_pub.publish(ma.diagnostic_array([status], Header(stamp=self.get_clock().now().to_msg()),
+                                                  msg_cls=DiagnosticArray))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C; returns the exit status (2 on invalid parameters or a failed configure)."""
+    rclpy.init(args=sys.argv if args is None else args)
+    node = None
+    try:
+        node = PolicyNode()
+        if node.config.autostart:
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                raise RuntimeError("configure failed (see the log)")
+            node.trigger_activate()
+        node.get_logger().info(f"policy_node ready: {node.config.task}, {node.config.mode}")
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, TypeError, RuntimeError) as exc:
+        print(f"policy_node: {exc}", file=sys.stderr, flush=True)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
