@@ -79,8 +79,14 @@ class _Stack:
             log.close()
 
 
-def run_episode(cfg, index: int, timeout: float = 600.0):
+def run_episode(cfg, index: int, timeout: float = 600.0, domain: int | None = None):
     """Run configuration ``index`` of ``cfg`` through ROS.
+
+    Args:
+        cfg: the ``EvalConfig``; index: configuration index.
+        timeout: seconds allowed for each wait (node start-up, the execution).
+        domain: ROS_DOMAIN_ID to use (already reserved by the caller, e.g. a test fixture);
+            default: lock a free one in ``ros_tools.domain_range()``.
 
     Returns:
         (frames: list of ``planning.execute.Frame``, plan dict from ``/plan``, subgoals
@@ -102,7 +108,9 @@ def run_episode(cfg, index: int, timeout: float = 600.0):
     from ros_tools import default_ros_env, domain_range, lock_domain
 
     t0 = time.monotonic()
-    domain, sock = lock_domain(*domain_range())
+    sock = None
+    if domain is None:
+        domain, sock = lock_domain(*domain_range())
     env = default_ros_env()
     env.update(ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1",
                PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p))
@@ -213,5 +221,6 @@ def run_episode(cfg, index: int, timeout: float = 600.0):
         node.destroy_node()
         ctx.try_shutdown()
         stack.stop()
-        sock.close()
+        if sock is not None:
+            sock.close()
 

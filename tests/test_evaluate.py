@@ -1,0 +1,87 @@
+"""Evaluation harness end to end on the tiny sim profile with tiny models trained on synthetic demos."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from diffskill_ros.evaluate import build_parser, config_from_args, main, run_evaluation
+from diffskill_ros.evaluation import EvalConfig
+from diffskill_ros.planning import ExecutorConfig, PlannerConfig
+
+torch.set_num_threads(1)
+
+
+def train_tiny_models(root):
+    """Tiny VAE + skills + BC on a synthetic (rolling_pin, spatula) dataset: LiftSpread's action layout."""
+    from diffskill_ros.data import make_synthetic_dataset
+    from diffskill_ros.train import TrainConfig
+    from diffskill_ros.train.run import train_run
+
+    make_synthetic_dataset(root / "data", n_traj=4, T=4, seed=0)
+    cfg = TrainConfig(vae_epochs=1, skill_epochs=1, bc_epochs=1, batch_size=8, vae_batch_size=16, n_buffer_neg=16,
+                      n_random_neg=16, head_hidden=(32,), tensorboard=False, progress=False)
+    train_run(root / "data", root / "run", cfg)
+    return root / "run"
+
+
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory):
+    return train_tiny_models(tmp_path_factory.mktemp("eval_models"))
+
+
+def tiny_config(models, out, method="diffskill", **kw):
+    return EvalConfig(task="LiftSpread", method=method, configs=1, profile="tiny", models=str(models), out=str(out),
+                      planner=PlannerConfig(n_seeds=8, iterations=3, dtype="float32"),
+                      executor=ExecutorConfig(max_steps=2, zero_steps=1), ni_every=100, **kw)
+
+
+def test_cli_help_and_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        build_parser().parse_args(["--help"])
+    assert e.value.code == 0
+    assert "direct_execution_oracle" in capsys.readouterr().out
+    cfg = config_from_args(build_parser().parse_args(["--task", "GatherTransport", "--configs", "3", "--seeds", "10"]))
+    assert (cfg.task, cfg.configs, cfg.planner.n_seeds, cfg.planner.iterations) == ("GatherTransport", 3, 10, 500)
+    assert main(["--method", "bc", "--through-ros"]) == 2
+    assert main(["--models", str(tmp_path / "none"), "--configs", "1"]) == 1
+    assert "no models" in capsys.readouterr().err
+
+
+def test_diffskill_episode_outputs(tiny_models, tmp_path):
+    try:
+        import cv2  # noqa: F401 - the MP4 needs opencv-python-headless (pin it in pyproject)
+        video = True
+    except ImportError:
+        video = False
+    doc = run_evaluation(tiny_config(tiny_models, tmp_path, video=video), log=lambda s: None)
+    ep = doc["episodes"][0]
+    assert doc["n"] == 1 and np.isfinite(doc["ni_mean"]) and doc["success_rate"] in (0.0, 1.0)
+    assert len(ep["plan"]["skills"]) == 2 and set(ep["plan"]["skills"]) <= {"rolling_pin", "spatula"}
+    assert len(ep["plan"]["sequences"]) == 4 and ep["plan"]["planning_s_per_sequence"] > 0
+    # 2 skills x (<= 2 policy steps + 1 zero step); the first step of a skill never stops on done
+    assert 2 * 2 <= ep["steps"] <= 2 * 3 and all(1 <= s <= 2 for s in ep["skill_steps"])
+    for f in ("LiftSpread_diffskill.json", "LiftSpread_diffskill.md", "summary.json", "table.md",
+              "LiftSpread_diffskill/config_0.png", *(["LiftSpread_diffskill/config_0.mp4"] if video else [])):
+        assert (tmp_path / f).stat().st_size > 0, f
+    table = (tmp_path / "table.md").read_text()
+    assert "| diffskill |" in table and "LiftSpread" in table and "paper DiffSkill" in table
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["LiftSpread"]["diffskill"]["n"] == 1
+    again = run_evaluation(tiny_config(tiny_models, tmp_path / "again", figure=False, video=False), log=lambda s: None)
+    assert again["episodes"][0]["normalized_improvement"] == ep["normalized_improvement"], "not deterministic"
+
+
+@pytest.mark.parametrize("method", ["bc", "single_tool_b", "no_discrete_planning", "direct_execution_oracle"])
+def test_baselines_and_ablations_run(tiny_models, tmp_path, method):
+    doc = run_evaluation(tiny_config(tiny_models, tmp_path, method, figure=False, video=False), log=lambda s: None)
+    ep = doc["episodes"][0]
+    assert np.isfinite(ep["normalized_improvement"])
+    if method == "single_tool_b":
+        assert ep["plan"]["skills"] == ["spatula", "spatula"] and len(ep["plan"]["sequences"]) == 1
+    if method == "direct_execution_oracle":
+        assert ep["plan"]["skills"] == ["spatula", "rolling_pin"]  # the task's skill order
+    if method == "bc":
+        assert ep["plan"]["skills"] == ["bc"] and 2 <= ep["steps"] <= 2 * 2 + 1
+    assert "Ablations" in (tmp_path / "table.md").read_text() or method == "bc"
