@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Reproduce the bundled models models/<task>/ (checkpoint.json + safetensors, <= 10 MB per task):
+#   1. generate demonstrations by trajectory optimisation (diffskill_ros.generate),
+#   2. train VAE -> skills (policies + feasibility + reward) -> BC (diffskill_ros.train),
+#   3. copy the run's checkpoint files into models/<task>/,
+#   4. evaluate on the test split (diffskill_ros.evaluate) and keep the tables next to them.
+#
+# Usage: bash scripts/train_bundled.sh [TASK ...]      (default: LiftSpread GatherTransport CutRearrange)
+# Knobs (environment): CONFIGS (demo configurations per task, default 200), WORKERS (generate
+# processes, default 2), PRESET (fast|reference, default fast), EPOCHS (train epochs per stage,
+# default: TrainConfig's), EVAL_CONFIGS (test configurations, default 20), THREADS (torch, default 1).
+#
+# Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
+# SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+. .venv/bin/activate
+TASKS=("${@:-LiftSpread GatherTransport CutRearrange}")
+read -r -a TASKS <<< "${TASKS[*]}"
+CONFIGS=${CONFIGS:-200}
+WORKERS=${WORKERS:-2}
+PRESET=${PRESET:-fast}
+EVAL_CONFIGS=${EVAL_CONFIGS:-20}
+THREADS=${THREADS:-1}
+EPOCH_ARGS=()
+[ -n "${EPOCHS:-}" ] && EPOCH_ARGS=(--epochs "$EPOCHS")
+
+for task in "${TASKS[@]}"; do
+  data="data/${task}_cpu"
+  run="runs/${task}_bundled"
+  if [ "${SYNTHETIC:-0}" = "1" ]; then
+    data="data/${task}_synthetic"
+    python - "$task" "$data" <<'PY'
+import sys
+from diffskill_ros.data import make_synthetic_dataset
+from diffskill_ros.tasks import load_task
+task = load_task(sys.argv[1])
+make_synthetic_dataset(sys.argv[2], n_traj=40, T=10, tools=tuple(t.name for t in task.actuated_tools))
+PY
+  else
+    # 1. demos: every single-tool skill of the task on CONFIGS training configurations
+    python -m diffskill_ros.generate --task "$task" --configs "$CONFIGS" --split train \
+      --profile cpu --preset "$PRESET" --workers "$WORKERS" --out "$data" --no-progress
+  fi
+  # 2. training, all stages (vae, skills, bc) into one run directory
+  python -m diffskill_ros.train --data "$data" --out "$run" --stage all --threads "$THREADS" \
+    --no-progress --no-tensorboard "${EPOCH_ARGS[@]}"
+  # 3. the bundled copy: weights + checkpoint.json (+ metrics for provenance)
+  mkdir -p "models/$task"
+  cp "$run"/checkpoint.json "$run"/vae.safetensors "$run"/skills.safetensors "$run"/bc.safetensors \
+     "$run"/metrics.json "models/$task/"
+  du -sh "models/$task"
+  # 4. evaluation on the fixed test split with the bundled models
+  python -m diffskill_ros.evaluate --task "$task" --method diffskill --configs "$EVAL_CONFIGS" \
+    --models "models/$task" --out "out/eval" --threads "$THREADS"
+done
+echo "tables: out/eval/table.md"
