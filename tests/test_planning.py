@@ -127,3 +127,24 @@ def test_executor_commands():
     with pytest.raises(ValueError, match="observation"):
         fresh.next(None)
     assert isinstance(Command("finished", -1, -1), Command)
+
+
+def test_benches_smoke():
+    from diffskill_ros.planning import bench_planner, bench_policy
+    r = bench_planner(n_seeds=4, iterations=2, dtype="float32")
+    assert r["sequences"] == 4 and r["planning_s_per_sequence"] > 0 and r["dtype"] == "float32"
+    p = bench_policy(steps=3)
+    assert p["policy_ms_per_step_median"] > 0
+
+
+def test_configs_round_trip_through_parameter_names():
+    from msgs_adapters import AdapterError
+    from msgs_adapters.params import dataclass_to_parameters, parameters_to_dataclass
+    flat = dataclass_to_parameters(PlannerConfig(n_seeds=7, dtype="float32"), "planner.")
+    assert flat["planner.n_seeds"] == 7 and flat["planner.lr"] == 0.5
+    back = parameters_to_dataclass(PlannerConfig, {**flat, "planner.lr": 1}, "planner.")  # int -> float
+    assert back == PlannerConfig(n_seeds=7, dtype="float32", lr=1.0)
+    with pytest.raises(AdapterError):
+        parameters_to_dataclass(PlannerConfig, {"n_seeds": "many"})
+    with pytest.raises(ValueError):
+        parameters_to_dataclass(ExecutorConfig, {"max_steps": 0})
