@@ -31,30 +31,39 @@ class MPMStep(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, solver: MPMSolver, x, v, C, F, col_pos, col_quat):  # noqa: D102
-        solver.write_frame(0, _np(x), _np(v), _np(C), _np(F))
-        solver.set_collider_poses(_np(col_pos), _np(col_quat))
-        solver.run()
-        bad, vmax = solver.health(solver.S)
-        if bad:
-            raise SimulationDiverged(f"{bad} particles became non-finite in a differentiable step")
+        # The solver may be shared with other envs: use our particle count, then restore theirs.
+        n_owner, solver.n = solver.n, x.shape[0]
+        try:
+            solver.write_frame(0, _np(x), _np(v), _np(C), _np(F))
+            solver.set_collider_poses(_np(col_pos), _np(col_quat))
+            solver.run()
+            bad, vmax = solver.health(solver.S)
+            if bad:
+                raise SimulationDiverged(f"{bad} particles became non-finite in a differentiable step")
+            out = solver.read_frame(solver.S)
+        finally:
+            solver.n = n_owner
         ctx.solver = solver
         ctx.save_for_backward(x, v, C, F, col_pos, col_quat)
-        out = solver.read_frame(solver.S)
         return tuple(torch.from_numpy(a).to(x.dtype) for a in out)
 
     @staticmethod
     def backward(ctx, gx, gv, gC, gF):  # noqa: D102
         solver: MPMSolver = ctx.solver
         x, v, C, F, col_pos, col_quat = ctx.saved_tensors
-        solver.write_frame(0, _np(x), _np(v), _np(C), _np(F))
-        solver.set_collider_poses(_np(col_pos), _np(col_quat))
-        solver.run()  # recompute the substep tape of this action step
-        solver.zero_grads()
-        zeros = lambda g, like: torch.zeros_like(like) if g is None else g  # noqa: E731
-        solver.write_grad(solver.S, _np(zeros(gx, x)), _np(zeros(gv, v)), _np(zeros(gC, C)), _np(zeros(gF, F)))
-        solver.run_grad()
-        g0 = solver.read_grad(0)
-        gpos, gquat = solver.collider_grads()
+        n_owner, solver.n = solver.n, x.shape[0]
+        try:
+            solver.write_frame(0, _np(x), _np(v), _np(C), _np(F))
+            solver.set_collider_poses(_np(col_pos), _np(col_quat))
+            solver.run()  # recompute the substep tape of this action step
+            solver.zero_grads()
+            zeros = lambda g, like: torch.zeros_like(like) if g is None else g  # noqa: E731
+            solver.write_grad(solver.S, _np(zeros(gx, x)), _np(zeros(gv, v)), _np(zeros(gC, C)), _np(zeros(gF, F)))
+            solver.run_grad()
+            g0 = solver.read_grad(0)
+            gpos, gquat = solver.collider_grads()
+        finally:
+            solver.n = n_owner
         out = [torch.from_numpy(a).to(x.dtype) for a in g0]
         return (None, *out, torch.from_numpy(np.ascontiguousarray(gpos)).to(col_pos.dtype),
                 torch.from_numpy(np.ascontiguousarray(gquat)).to(col_quat.dtype))

@@ -7,6 +7,7 @@ One env = one task at one profile. The Taichi solver (fields + compiled kernels)
 from __future__ import annotations
 
 import dataclasses
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,7 +69,8 @@ class DoughEnv:
         if key not in _SOLVERS:
             params = [ColliderParams(c.kind, c.size, c.friction) for c in self.rig.colliders]
             _SOLVERS[key] = MPMSolver(self.res, task.physics, params, self.profile.max_particles, serial=serial)
-        self.solver = _SOLVERS[key]
+        self._solver = _SOLVERS[key]
+        self._stash: tuple | None = None  # this env's particle state while another env holds the solver
         self._tool_overrides: dict[str, np.ndarray] = {}
         self._tools = self.rig.initial_states()
         self._goal: np.ndarray | None = None
@@ -78,6 +80,29 @@ class DoughEnv:
         self._camera = None
         self._metric = None
         self._initial_distance: float | None = None
+
+    # ------------------------------------------------------------------ solver ownership
+
+    @property
+    def solver(self) -> MPMSolver:
+        """The (shared, cached) Taichi solver, holding this env's particle state.
+
+        Envs of the same task and profile share one solver (one compile). The solver's persistent
+        frame holds the state of whichever env used it last; taking it over stashes the previous
+        owner's state in numpy and restores ours, so envs never see each other's dough.
+        """
+        s = self._solver
+        owner = s.owner() if s.owner is not None else None
+        if owner is not self:
+            if owner is not None and s.n > 0:
+                owner._stash = s.read_frame(s.HOME)
+            if self._stash is not None:
+                s.load(*self._stash, frame=s.HOME)
+                self._stash = None
+            else:
+                s.n = 0
+            s.owner = weakref.ref(self)
+        return s
 
     # ------------------------------------------------------------------ episode control
 

@@ -72,6 +72,7 @@ class MPMSolver:
         self.K = len(colliders)
         self.colliders = list(colliders)
         self.n = 0
+        self.owner = None  # weakref to the DoughEnv whose state the HOME frame holds
         # Taichi's CPU thread-pool dispatch costs ~70-90 us per parallel loop here, more than a
         # whole loop over a few thousand particles; serial kernels win at the CPU profile's sizes.
         self._serial = bool(serial)

@@ -175,3 +175,17 @@ def test_rollout_matches_step(env):
         env.step(a)
     np.testing.assert_allclose(states[-1].x.detach().numpy(), env.particles(), atol=1e-6)
     np.testing.assert_allclose(tools[-1]["spatula"][0].numpy(), env.tool_states()["spatula"].pos, atol=1e-12)
+
+
+def test_envs_sharing_a_solver_keep_their_own_dough(task, env):
+    other = DoughEnv(task, "tiny")
+    assert other.solver is env.solver  # one compiled solver per task and profile
+    env.reset_particles(ball((0.65, 0.12, 0.5), 0.04, 200, seed=8))
+    other.reset_particles(ball((0.4, 0.2, 0.5), 0.03, 150, seed=9))
+    a = np.zeros(env.action_dim)
+    mine = env.particles().copy()
+    for _ in range(2):
+        other.step(a)
+    assert env.n_particles == 200 and np.array_equal(env.particles(), mine)
+    env.step(a)
+    assert other.n_particles == 150 and other.particles()[:, 0].mean() < 0.5
