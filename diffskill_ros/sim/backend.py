@@ -23,12 +23,17 @@ class Backend:
         precision: 'f32' (default) or 'f64' (tests of gradients).
         threads: CPU threads; fixed because it is part of Taichi's offline-cache key.
         debug: Taichi debug mode (bounds checks), slow.
+        torch_threads: torch intra-op threads in simulator processes. The simulator's torch work
+            (tool kinematics, per-step losses) is many tiny tensors; with more than one thread,
+            torch's OpenMP workers contend with Taichi's and a tool-kinematics step took 14 ms
+            instead of 0.6 ms here. 0 leaves torch's setting alone.
     """
 
     arch: str = "cpu"
     precision: str = "f32"
     threads: int = 2
     debug: bool = False
+    torch_threads: int = 1
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
@@ -47,6 +52,7 @@ def default_backend() -> Backend:
         precision=os.environ.get("DIFFSKILL_PRECISION", "f32"),
         threads=int(os.environ.get("DIFFSKILL_THREADS", "2")),
         debug=os.environ.get("DIFFSKILL_TAICHI_DEBUG", "0") == "1",
+        torch_threads=int(os.environ.get("DIFFSKILL_TORCH_THREADS", "1")),
     )
 
 
@@ -76,6 +82,9 @@ def init_taichi(backend: Backend | None = None) -> Backend:
     if cache:
         kwargs["offline_cache_file_path"] = cache
     ti.init(**kwargs)
+    if backend.torch_threads > 0:
+        import torch
+        torch.set_num_threads(backend.torch_threads)
     _current = backend
     return backend
 
