@@ -1,0 +1,113 @@
+"""Frozen settings of the trajectory optimiser: the one source of truth for its numbers.
+
+Two presets:
+
+- :meth:`TrajOptConfig.reference`: the original's demonstration generator (reference section 3):
+  Adam, lr 0.02 (0.01 CutRearrange), 200 iterations, constant step size, zero initial actions,
+  500-particle Sinkhorn subsample redrawn every iteration and summed over all T steps, the
+  lowest-loss iterate kept, 10 zero-action settling steps first, CutRearrange's three restarts.
+- :meth:`TrajOptConfig.fast`: the same objective with a larger, cosine-decayed step size and a
+  few times fewer iterations (see ``diffskill_ros/trajopt/MEASUREMENTS.md`` for the measured quality side by side).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from diffskill_ros.config import TaskConfig
+
+
+@dataclass(frozen=True)
+class TrajOptConfig:
+    """Adam over an open-loop (T, A) action sequence.
+
+    Args:
+        iterations: Adam iterations per restart (reference 200).
+        lr: Adam step size, normalized action units (reference 0.02; CutRearrange 0.01).
+        lr_final: step size at the last iteration when ``schedule`` is 'cosine' (ignored for 'constant').
+        schedule: 'constant' (reference) or 'cosine' (decay from ``lr`` to ``lr_final``).
+        betas: Adam moment coefficients (torch defaults, as the reference).
+        init: initial actions: 'zeros' (reference).
+        restarts: 'auto' (the reference's: CutRearrange configurations with index % 3 == 1 also try
+            gripper x = -1 and +1 for the first 10 steps; the largest relative loss drop wins) or 'none'.
+        settle_steps: zero-action steps the env runs before solving (reference 10).
+        subsample: particles per point cloud in the Sinkhorn shape term (reference 500), redrawn
+            every iteration (the same indices at every step; the goal is subsampled independently).
+        step_stride: evaluate the shape term every ``step_stride``-th step (always incl. the last),
+            rescaled by T / (number of evaluated steps) so the loss keeps the reference's scale (1 = all steps).
+        select: which iterate is returned: 'loss' (lowest objective, reference) or 'metric' (highest
+            normalized improvement of the final state on the fixed evaluation subsample).
+        seed: seed of the per-iteration subsample draws (the run is deterministic given it).
+        progress: show a tqdm progress bar (iteration, loss, normalized improvement).
+        torch_threads: torch intra-op threads during optimisation (default 1: the batched Sinkhorn
+            ran 2-10x slower with 2 threads on the shared 2-core machine; None = leave as is).
+    """
+
+    iterations: int = 200
+    lr: float = 0.02
+    lr_final: float = 0.002
+    schedule: str = "constant"
+    betas: tuple[float, float] = (0.9, 0.999)
+    init: str = "zeros"
+    restarts: str = "auto"
+    settle_steps: int = 10
+    subsample: int = 500
+    step_stride: int = 1
+    select: str = "loss"
+    seed: int = 0
+    progress: bool = False
+    torch_threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0 or self.lr <= 0 or self.lr_final <= 0:
+            raise ValueError(f"invalid iterations/lr: {self.iterations}, {self.lr}, {self.lr_final}")
+        if self.schedule not in ("constant", "cosine"):
+            raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
+        if self.init != "zeros":
+            raise ValueError(f"init must be 'zeros', got {self.init!r}")
+        if self.restarts not in ("auto", "none"):
+            raise ValueError(f"restarts must be 'auto' or 'none', got {self.restarts!r}")
+        if self.select not in ("loss", "metric"):
+            raise ValueError(f"select must be 'loss' or 'metric', got {self.select!r}")
+        if self.subsample < 1 or self.step_stride < 1 or self.settle_steps < 0:
+            raise ValueError("subsample and step_stride must be >= 1, settle_steps >= 0")
+
+    def replace(self, **kw) -> "TrajOptConfig":
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **kw)
+
+    @classmethod
+    def reference(cls, task: TaskConfig | str, **kw) -> "TrajOptConfig":
+        """The original's settings for ``task`` (lr 0.01 for CutRearrange, else 0.02; 200 iterations)."""
+        name = task if isinstance(task, str) else task.name
+        base = dict(iterations=200, lr=0.01 if name == "CutRearrange" else 0.02, schedule="constant")
+        base.update(kw)
+        return cls(**base)
+
+    @classmethod
+    def fast(cls, task: TaskConfig | str, **kw) -> "TrajOptConfig":
+        """Fewer iterations with a larger cosine-decayed step and a cheaper shape term (see module doc)."""
+        name = task if isinstance(task, str) else task.name
+        lr = 0.05 if name == "CutRearrange" else 0.1
+        base = dict(iterations=FAST_ITERATIONS, lr=lr, lr_final=lr / 10.0, schedule="cosine",
+                    subsample=FAST_SUBSAMPLE, step_stride=FAST_STRIDE)
+        base.update(kw)
+        return cls(**base)
+
+
+#: Measured fast preset (diffskill_ros/trajopt/MEASUREMENTS.md): iterations, shape-term subsample, step stride.
+FAST_ITERATIONS = 30
+FAST_SUBSAMPLE = 200
+FAST_STRIDE = 5
+
+PRESETS = ("fast", "reference")
+
+
+def preset(name: str, task: TaskConfig | str, **kw) -> TrajOptConfig:
+    """:meth:`TrajOptConfig.fast` or :meth:`TrajOptConfig.reference` by name."""
+    if name == "fast":
+        return TrajOptConfig.fast(task, **kw)
+    if name == "reference":
+        return TrajOptConfig.reference(task, **kw)
+    raise ValueError(f"unknown preset {name!r}; presets: {PRESETS}")

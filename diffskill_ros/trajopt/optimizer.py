@@ -1,0 +1,268 @@
+"""Gradient-based trajectory optimisation through the differentiable simulator (reference section 3).
+
+Adam over an open-loop (T, A) normalized action sequence; after each step the actions are
+clamped to [-1, 1] and multiplied by the skill's action mask; the lowest-loss iterate is kept.
+One iteration = a differentiable rollout (``DoughEnv.rollout``), the batched objective
+(:class:`~diffskill_ros.trajopt.losses.SkillObjective`), and the backward pass, split so that the
+loss's own backward (down to the particle states) and the simulator's backward are timed apart.
+
+Typical use::
+
+    env = DoughEnv(task, "cpu")
+    res = solve(env, configuration, "spatula", TrajOptConfig.fast(task))
+    res.actions   # (T, A) float32, the best iterate
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from diffskill_ros.losses import ShapeMetric
+from diffskill_ros.sim.mpm import SimulationDiverged
+from diffskill_ros.trajopt.config import TrajOptConfig
+from diffskill_ros.trajopt.losses import SkillObjective
+
+
+@dataclass
+class TrajOptResult:
+    """Outcome of one optimisation.
+
+    Args:
+        actions: (T, A) float32 best actions (already clamped and masked).
+        mask: (A,) float32 action mask of the skill.
+        best_loss: objective of ``actions``.
+        best_iteration: iteration that produced them (0 = the initial actions).
+        initial_loss: objective of the initial actions.
+        normalized_improvement: (d0 - dT) / d0 of the best iterate's final state on the fixed
+            evaluation subsample (d0 = the state the optimisation started from).
+        losses, nis: per-iteration objective and normalized improvement.
+        timings: wall seconds: 'forward' (simulation), 'backward' (simulation adjoint), 'loss'
+            (objective forward + its backward to the states), 'metric', 'total'.
+        restart: name of the winning initialisation.
+        iterations: iterations run (all restarts).
+    """
+
+    actions: np.ndarray
+    mask: np.ndarray
+    best_loss: float
+    best_iteration: int
+    initial_loss: float
+    normalized_improvement: float
+    losses: list[float] = field(default_factory=list)
+    nis: list[float] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    restart: str = "zeros"
+    iterations: int = 0
+
+
+def skill_mask(task, skill: str | None) -> np.ndarray:
+    """(A,) float32: 1 on the action dims of the skill's tools (``None`` or 'all' = every tool)."""
+    A = task.action_dim
+    if skill is None:
+        return np.ones(A, np.float32)
+    tools = task.skill(skill).tools
+    m = np.zeros(A, np.float32)
+    for name, sl in task.action_slices().items():
+        if name in tools:
+            m[sl] = 1.0
+    return m
+
+
+def settle(env, steps: int) -> None:
+    """Run ``steps`` zero-action steps (the reference lets the scene settle for 10 before solving)."""
+    zero = np.zeros(env.action_dim)
+    for _ in range(int(steps)):
+        env.step(zero)
+
+
+def _restart_inits(task, configuration, skill: str | None, T: int, cfg: TrajOptConfig) -> list[tuple[str, np.ndarray]]:
+    """Initial action sequences: zeros, plus the reference's CutRearrange restarts."""
+    A = task.action_dim
+    inits = [("zeros", np.zeros((T, A), np.float32))]
+    if cfg.restarts != "auto" or task.name != "CutRearrange" or configuration is None:
+        return inits
+    # Reference: init_v % 3 == 1 (the cut dough, whose next skill moves a piece with the gripper).
+    tools = task.skill(skill).tools if skill else tuple(t.name for t in task.actuated_tools)
+    if not str(configuration.stage).startswith("cut->") or "gripper" not in tools:
+        return inits
+    gx = task.action_slices()["gripper"].start  # gripper x dim
+    for name, val in (("gripper_x-1", -1.0), ("gripper_x+1", 1.0)):
+        a = np.zeros((T, A), np.float32)
+        a[:10, gx] = val
+        inits.append((name, a))
+    return inits
+
+
+def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarray | None = None,
+                     init: np.ndarray | None = None, horizon: int | None = None,
+                     metric: ShapeMetric | None = None, desc: str = "trajopt") -> TrajOptResult:
+    """Optimise one action sequence from the env's current state (the env itself does not move).
+
+    Args:
+        env: a reset (and settled) ``DoughEnv``.
+        skill: skill name (mask + contact tools from ``task.skill``); None = all tools, contact on
+            the 'all' skill's tools if the task has one.
+        cfg: optimiser settings.
+        goal: (M, 3) goal particles (default: the episode's goal).
+        init: (T, A) initial actions (default zeros).
+        horizon: T (default ``task.horizon``).
+        metric: normalized-improvement metric (default: a fresh ShapeMetric reset on the current
+            particles with ``cfg.seed``).
+        desc: progress-bar label.
+
+    Returns:
+        :class:`TrajOptResult`.
+    """
+    from tqdm import tqdm
+
+    task = env.task
+    T = int(horizon or task.horizon)
+    goal = env.goal_particles() if goal is None else np.asarray(goal, np.float32)
+    if goal is None:
+        raise ValueError("no goal: reset the env with a configuration or pass goal=")
+    if skill is None:
+        names = [s.name for s in task.skills]
+        contact = task.skill("all").contact if "all" in names else ()
+    else:
+        contact = task.skill(skill).contact
+    mask_np = skill_mask(task, skill)
+    start = env.particle_state()
+    dtype = start.x.dtype
+    obj = SkillObjective(task, goal, contact, cfg.subsample, cfg.step_stride, dtype)
+    if metric is None:
+        metric = ShapeMetric(task.loss)
+        metric.reset(start.x.numpy(), goal, rng=cfg.seed)
+    rng = np.random.default_rng([cfg.seed, 7])
+    old_threads = torch.get_num_threads()
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+
+    mask = torch.from_numpy(mask_np).to(torch.float64)
+    a0 = np.zeros((T, task.action_dim), np.float32) if init is None else np.asarray(init, np.float32)
+    a = torch.tensor(a0, dtype=torch.float64).clamp(-1, 1).mul(mask).requires_grad_(True)
+    opt = torch.optim.Adam([a], lr=cfg.lr, betas=cfg.betas)
+    K = cfg.iterations
+    tm = dict(forward=0.0, backward=0.0, loss=0.0, metric=0.0, total=0.0)
+    losses: list[float] = []
+    nis: list[float] = []
+    best = (math.inf, 0, a.detach().clone(), float("nan"))
+    t_start = time.perf_counter()
+    bar = tqdm(total=K + 1, desc=desc, disable=not cfg.progress, leave=False, dynamic_ncols=True)
+    lr_scale = 1.0
+    try:
+        for it in range(K + 1):  # iteration K only evaluates the last update
+            if cfg.schedule == "cosine" and K > 0:
+                lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * min(it, K) / K))
+            else:
+                lr = cfg.lr
+            for g in opt.param_groups:
+                g["lr"] = lr * lr_scale
+            t0 = time.perf_counter()
+            try:
+                states, tools = env.rollout(a, state=start)
+            except SimulationDiverged:
+                # Back off: return to the best iterate with half the step size.
+                lr_scale *= 0.5
+                with torch.no_grad():
+                    a.copy_(best[2])
+                losses.append(float("nan"))
+                nis.append(float("nan"))
+                bar.update(1)
+                continue
+            t1 = time.perf_counter()
+            xs = [s.x.detach().requires_grad_(True) for s in states]
+            v_last = states[-1].v.detach().requires_grad_(True)
+            idx, gidx = obj.draw(xs[0].shape[0], rng)
+            parts = obj(xs, v_last, tools, idx, gidx)
+            if it < K:
+                opt.zero_grad()
+                parts.total.backward(retain_graph=True)
+            t2 = time.perf_counter()
+            ni = metric.normalized_improvement(xs[-1].detach().to(torch.float32).numpy())
+            t3 = time.perf_counter()
+            loss = float(parts.total.detach())
+            losses.append(loss)
+            nis.append(ni)
+            key = -ni if cfg.select == "metric" else loss
+            if key < best[0]:
+                best = (key, it, a.detach().clone(), ni)
+            if it < K:
+                outs, grads = [], []
+                for s, x in zip(states[1:], xs[1:]):
+                    if x.grad is not None:
+                        outs.append(s.x)
+                        grads.append(x.grad)
+                if v_last.grad is not None:
+                    outs.append(states[-1].v)
+                    grads.append(v_last.grad)
+                torch.autograd.backward(outs, grads)
+                if a.grad is not None:
+                    a.grad.nan_to_num_(0.0, 0.0, 0.0)
+                opt.step()
+                with torch.no_grad():
+                    a.clamp_(-1.0, 1.0).mul_(mask)
+            t4 = time.perf_counter()
+            tm["forward"] += t1 - t0
+            tm["loss"] += t2 - t1
+            tm["metric"] += t3 - t2
+            tm["backward"] += t4 - t3
+            bar.set_postfix(loss=f"{loss:.4g}", ni=f"{ni:.3f}", best=f"{best[3]:.3f}")
+            bar.update(1)
+    finally:
+        bar.close()
+        if cfg.torch_threads:
+            torch.set_num_threads(old_threads)
+    tm["total"] = time.perf_counter() - t_start
+    finite = [l for l in losses if math.isfinite(l)]
+    best_loss = losses[best[1]] if best[1] < len(losses) else math.inf
+    return TrajOptResult(actions=best[2].numpy().astype(np.float32), mask=mask_np, best_loss=float(best_loss),
+                         best_iteration=int(best[1]), initial_loss=float(finite[0]) if finite else math.inf,
+                         normalized_improvement=float(best[3]), losses=losses, nis=nis, timings=tm,
+                         iterations=K)
+
+
+def solve(env, configuration, skill: str | None, cfg: TrajOptConfig, horizon: int | None = None,
+          desc: str | None = None) -> TrajOptResult:
+    """Reset the env to ``configuration``, settle it, and optimise (with the reference's restarts).
+
+    The env is left at the settled start state (ready for replaying the result).
+
+    Args:
+        env: a ``DoughEnv`` of the configuration's task.
+        configuration: a ``tasks.generators.Configuration``.
+        skill: skill name, or None for all tools.
+        cfg: optimiser settings.
+        horizon: T (default ``task.horizon``).
+        desc: progress-bar label.
+
+    Returns:
+        The best :class:`TrajOptResult` over the restarts (largest relative loss drop).
+    """
+    env.reset(configuration)
+    settle(env, cfg.settle_steps)
+    task = env.task
+    T = int(horizon or task.horizon)
+    metric = ShapeMetric(task.loss)
+    metric.reset(env.particles(), configuration.goal_particles, rng=cfg.seed)
+    best: TrajOptResult | None = None
+    best_drop = -math.inf
+    iterations = 0
+    timings: dict[str, float] = {}
+    for name, init in _restart_inits(task, configuration, skill, T, cfg):
+        r = optimize_actions(env, skill, cfg, init=init, horizon=T, metric=metric,
+                             desc=desc or f"{task.name}/{skill or 'all'}/{name}")
+        r.restart = name
+        iterations += r.iterations
+        for k, v in r.timings.items():
+            timings[k] = timings.get(k, 0.0) + v
+        drop = (r.initial_loss - r.best_loss) / max(abs(r.initial_loss), 1e-12)
+        if best is None or drop > best_drop:
+            best, best_drop = r, drop
+    assert best is not None
+    best.iterations, best.timings = iterations, timings
+    return best

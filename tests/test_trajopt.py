@@ -1,0 +1,123 @@
+"""Trajectory optimiser on a tiny Lift scene: loss drops, the spatula carries the dough to the goal,
+masking, reset motion, oracle. One env for the module (its solver compiles once per process)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from diffskill_ros.sim.env import DoughEnv
+from diffskill_ros.tasks import load_task
+from diffskill_ros.tasks.generators import make_configuration
+from diffskill_ros.trajopt import (SkillObjective, TrajOptConfig, evaluated_steps, optimize_actions, preset, settle,
+                                   skill_mask, solve)
+from diffskill_ros.trajopt.reset_motion import controller_action, reset_motion
+
+H = 16  # short horizon keeps the module fast; the objective is the same as at T = 50
+
+
+@pytest.fixture(scope="module")
+def lift():
+    task = load_task("Lift")
+    env = DoughEnv(task, "tiny")
+    conf = make_configuration(task, "train", 0, profile="tiny")
+    return task, env, conf
+
+
+def test_config_presets_and_validation():
+    ref = TrajOptConfig.reference("Lift")
+    assert (ref.lr, ref.iterations, ref.schedule, ref.subsample, ref.step_stride) == (0.02, 200, "constant", 500, 1)
+    assert TrajOptConfig.reference("CutRearrange").lr == 0.01
+    assert preset("fast", "Lift").iterations < ref.iterations
+    with pytest.raises(ValueError):
+        TrajOptConfig(schedule="linear")
+    with pytest.raises(ValueError):
+        TrajOptConfig(step_stride=0)
+    assert evaluated_steps(50, 1) == list(range(1, 51))
+    assert evaluated_steps(50, 5)[-1] == 50 and len(evaluated_steps(50, 5)) == 10
+    assert evaluated_steps(7, 3) == [1, 4, 7]
+
+
+def test_skill_mask():
+    task = load_task("Lift")
+    m = skill_mask(task, "spatula")
+    sl = task.action_slices()
+    assert m[sl["spatula"]].all() and not m[sl["rolling_pin"]].any()
+    assert skill_mask(task, "all").all() and skill_mask(task, None).all()
+
+
+def test_objective_batched_matches_per_step():
+    task = load_task("Lift")
+    g = torch.Generator().manual_seed(0)
+    goal = torch.rand(60, 3, generator=g, dtype=torch.float64) * 0.05 + 0.3
+    xs = [torch.rand(60, 3, generator=g, dtype=torch.float64) * 0.05 + 0.3 + 0.01 * t for t in range(5)]
+    obj = SkillObjective(task, goal.numpy(), (), subsample=60, step_stride=1, dtype=torch.float64)
+    idx, gidx = torch.arange(60), torch.arange(60)
+    tools = [{}] * 5
+    parts = obj(xs, torch.zeros(60, 3, dtype=torch.float64), tools, idx, gidx)
+    from diffskill_ros.losses import sinkhorn_distance
+    per = sum(float(sinkhorn_distance(x, goal)) for x in xs[1:])
+    assert parts.shape == pytest.approx(per, rel=2e-3)
+    strided = SkillObjective(task, goal.numpy(), (), subsample=60, step_stride=2, dtype=torch.float64)
+    ps = strided(xs, torch.zeros(60, 3, dtype=torch.float64), tools, idx, gidx)
+    exp = (float(sinkhorn_distance(xs[2], goal)) + float(sinkhorn_distance(xs[4], goal))) * 4 / 2
+    assert ps.shape == pytest.approx(exp, rel=2e-3)
+
+
+def test_optimizer_lowers_loss_and_moves_dough_toward_goal(lift):
+    task, env, conf = lift
+    cfg = TrajOptConfig.fast(task, iterations=5, lr=0.25, schedule="constant", settle_steps=2)
+    res = solve(env, conf, "spatula", cfg, horizon=H)
+    assert res.actions.shape == (H, task.action_dim)
+    assert np.abs(res.actions).max() <= 1.0 + 1e-6
+    assert not res.actions[:, task.action_slices()["rolling_pin"]].any()       # masked to the skill
+    # a clear margin: over a 16-step horizon even a perfect lift lowers the summed distance ~20%
+    assert res.best_loss < 0.95 * res.initial_loss
+    assert {"forward", "backward", "loss", "total"} <= set(res.timings)
+    # replay from the settled start: the dough's centroid gets closer to the goal's
+    goal_c = conf.goal_particles.mean(0)
+    d_start = np.linalg.norm(env.particles().mean(0) - goal_c)
+    sp0 = env.tool_states()["spatula"].pos.copy()
+    for a in res.actions:
+        env.step(a.astype(np.float64))
+    d_end = np.linalg.norm(env.particles().mean(0) - goal_c)
+    sp1 = env.tool_states()["spatula"].pos
+    assert d_end < d_start - 0.01                                               # >= 1 cm closer
+    assert np.linalg.norm(sp1 - sp0) > 0.01                                    # the spatula moved
+    assert res.normalized_improvement > 0.05
+
+
+def test_reset_motion_returns_spatula(lift):
+    task, env, conf = lift
+    env.reset(conf)
+    start = env.tool_states()
+    a = np.zeros(task.action_dim)
+    sl = task.action_slices()["spatula"]
+    a[sl] = [-1.0, 1.0, 0, 0, 0, 0.5]
+    for _ in range(4):
+        env.step(a)
+    _, err0 = controller_action(task, ["spatula"], env.tool_states(), start)
+    assert err0 > 0.02
+    rm = reset_motion(env, ["spatula"], start, max_frames=5)
+    assert rm.converged and rm.final_error < 5e-3
+    assert 1 <= len(rm.frame_steps) <= 5 and rm.frame_steps[-1] == rm.n_steps - 1
+    assert rm.rgb.shape[0] == rm.tool_states.shape[0] == len(rm.frame_steps)
+    assert np.linalg.norm(env.tool_states()["spatula"].pos - start["spatula"].pos) < 5e-3
+
+
+def test_oracle_all_tools(lift):
+    from diffskill_ros.trajopt import trajopt_oracle
+    task, env, conf = lift
+    cfg = TrajOptConfig.reference(task, iterations=1, settle_steps=1)
+    actions, ni = trajopt_oracle(env, conf, cfg, horizon=4)
+    assert actions.shape == (4, task.action_dim) and math.isfinite(ni)
+
+
+def test_optimize_actions_from_current_state(lift):
+    task, env, conf = lift
+    env.reset(conf)
+    settle(env, 1)
+    r = optimize_actions(env, None, TrajOptConfig(iterations=0), horizon=3)
+    assert r.iterations == 0 and len(r.losses) == 1 and r.best_iteration == 0
+    assert not r.actions.any()
