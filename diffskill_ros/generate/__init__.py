@@ -1,0 +1,165 @@
+"""Demonstration dataset generation: ``python -m diffskill_ros.generate`` (see ``--help``).
+
+For each (configuration, skill) the trajectory optimiser (:mod:`diffskill_ros.trajopt`) finds an
+open-loop action sequence; the best one is replayed with ``env.step`` recording 64x64 RGB-D at
+every step, the actions, tool states, per-step reward (-Sinkhorn to the goal), the goal
+observation and the tool reset motion, and written as one ``.npz`` per trajectory in the format
+of :mod:`diffskill_ros.data.trajectory` (atomic temp-file + rename, embedded checksum) plus
+``manifest.json`` (task, generator version, profile, config hash; :mod:`diffskill_ros.data.manifest`).
+
+Resume: at start the directory is reconciled (corrupt/partial files and temp leftovers deleted,
+valid files the manifest lost re-added), finished trajectories are skipped. A kill at any point
+loses only the jobs in flight.
+
+Execution: a local process pool (``--workers``; 0 = in this process), or a Ray cluster
+(``--ray-address``), where each (configuration, skill) is an independent task. Both run the same
+:func:`~diffskill_ros.generate.jobs.run_job`; results are deterministic per job (seeded), so both
+produce the same files up to the recorded wall times.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+from diffskill_ros.generate.jobs import GENERATOR_VERSION, Job, config_hash, get_env, make_demo, run_job
+
+__all__ = ["GENERATOR_VERSION", "Job", "config_hash", "get_env", "make_demo", "run_job", "plan_jobs", "generate",
+           "default_skills"]
+
+
+def default_skills(task_name: str) -> list[str]:
+    """The task's single-tool skills (every skill except 'all')."""
+    from diffskill_ros.tasks import load_task
+    return [s.name for s in load_task(task_name).skills if s.name != "all"]
+
+
+def plan_jobs(task: str, configs: int, skills: Sequence[str], out: str, profile: str = "cpu", preset: str = "fast",
+              iterations: int | None = None, split: str = "train", seed: int = 0, start: int = 0,
+              torch_threads: int | None = 1, progress: bool = False, horizon: int | None = None) -> list[Job]:
+    """All jobs of a dataset, configuration-major (config 0 every skill, then config 1, ...)."""
+    return [Job(task, split, i, seed, s, profile, preset, iterations, str(out), torch_threads, progress, horizon)
+            for i in range(start, start + configs) for s in skills]
+
+
+def _spawn_init(threads: int | None) -> None:  # pragma: no cover - runs in workers
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    if threads:
+        import torch
+        torch.set_num_threads(threads)
+
+
+def _run_local(jobs: list[Job], chash: str, workers: int, on_result: Callable[[dict], None]) -> None:
+    if workers <= 0:
+        for j in jobs:
+            on_result(run_job(j, chash))
+        return
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    threads = jobs[0].torch_threads if jobs else None
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                initializer=_spawn_init, initargs=(threads,)) as pool:
+        futs = [pool.submit(run_job, j, chash) for j in jobs]
+        try:
+            for f in cf.as_completed(futs):
+                on_result(f.result())
+        except BaseException:
+            for f in futs:
+                f.cancel()
+            raise
+
+
+def _run_ray(jobs: list[Job], chash: str, address: str, on_result: Callable[[dict], None]) -> None:
+    try:
+        import ray
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise SystemExit("--ray-address needs ray (pip install 'ray==2.60.0')") from e
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 runtime_env={"env_vars": {k: v for k, v in os.environ.items() if k.startswith("DIFFSKILL_")}})
+    remote = ray.remote(num_cpus=1, max_retries=2)(run_job)
+    pending = [remote.remote(j, chash) for j in jobs]
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for r in done:
+                on_result(ray.get(r))
+    except BaseException:
+        for r in pending:
+            ray.cancel(r, force=True)
+        raise
+
+
+def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[str] | None = None,
+             workers: int | None = None, profile: str = "cpu", preset: str = "fast", iterations: int | None = None,
+             split: str = "train", seed: int = 0, start: int = 0, ray_address: str | None = None,
+             progress: bool = True, log: Callable[[str], None] | None = None, horizon: int | None = None,
+             torch_threads: int | None = 1) -> dict:
+    """Generate (or resume) a demonstration dataset.
+
+    Args:
+        task: task name.
+        configs: number of configurations (indices ``start .. start + configs - 1`` of ``split``).
+        out: dataset directory.
+        skills: skills to demonstrate (default: every single-tool skill).
+        workers: local worker processes (default ``os.cpu_count()``; 0 = in this process).
+        profile: simulator profile ('cpu', 'tiny', 'paper').
+        preset: optimiser preset ('fast' or 'reference').
+        iterations: Adam iterations (default: the preset's).
+        split, seed, start: which configurations.
+        ray_address: run on this Ray cluster instead of the local pool.
+        progress: progress bars (overall; per optimisation when running in this process).
+        log: line logger (default: stderr).
+        horizon: action steps per demo (default: the task's, 50).
+        torch_threads: torch threads per job (default 1 everywhere: files do not depend on the mode).
+
+    Returns:
+        {'out', 'total', 'skipped', 'done', 'failed', 'errors', 'wall_s'}.
+    """
+    from tqdm import tqdm
+
+    from diffskill_ros.data.manifest import Manifest, reconcile
+
+    log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    out = str(Path(out))
+    skills = list(skills or default_skills(task))
+    chash = config_hash(task, profile, preset, iterations, horizon)
+    Manifest.open(out, task=task, generator_version=GENERATOR_VERSION, sim_profile=profile, config_hash=chash)
+    scan = reconcile(out)
+    if scan.corrupt or scan.temp_files or scan.unlisted:
+        log(f"resume: {len(scan.corrupt)} corrupt file(s) removed, {len(scan.temp_files)} temp leftover(s) "
+            f"removed, {len(scan.unlisted)} unlisted valid file(s) recorded")
+    manifest = Manifest.load(out)
+    if workers is None:
+        workers = os.cpu_count() or 1
+    in_process = ray_address is None and workers <= 0
+    jobs_all = plan_jobs(task, configs, skills, out, profile, preset, iterations, split, seed, start,
+                         torch_threads=torch_threads, progress=progress and in_process, horizon=horizon)
+    todo = [j for j in jobs_all if not manifest.is_finished(out, j.filename)]
+    skipped = len(jobs_all) - len(todo)
+    if skipped:
+        log(f"resume: {skipped} of {len(jobs_all)} trajectories already finished")
+    t0 = time.perf_counter()
+    results: list[dict] = []
+    bar = tqdm(total=len(todo), desc=f"generate {task}", disable=not progress or not todo, dynamic_ncols=True)
+
+    def on_result(r: dict) -> None:
+        results.append(r)
+        if not r["ok"]:
+            log(f"FAILED {r['file']}: {r['error']}")
+        bar.set_postfix(ni=f"{r['normalized_improvement']:.3f}", s=f"{r['wall_time_s']:.0f}")
+        bar.update(1)
+
+    if ray_address:
+        _run_ray(todo, chash, ray_address, on_result)
+    else:
+        _run_local(todo, chash, workers, on_result)
+    bar.close()
+    failed = [r for r in results if not r["ok"]]
+    return {"out": out, "total": len(jobs_all), "skipped": skipped, "done": len(results) - len(failed),
+            "failed": len(failed), "errors": {r["file"]: r["error"] for r in failed},
+            "wall_s": time.perf_counter() - t0}

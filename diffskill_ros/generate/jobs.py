@@ -1,0 +1,199 @@
+"""One demonstration job = one (configuration, skill): optimise, replay, record, write atomically.
+
+Worker processes keep one ``DoughEnv`` per (task, profile) in :data:`_ENVS` and reuse it for every
+job they run (the Taichi solver and its compiled kernels live for the process).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+import traceback
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffskill_ros.config import to_dict
+
+#: Version of the demonstration generator; part of the manifest (bump when demos change meaning).
+GENERATOR_VERSION = "trajopt-1"
+
+_ENVS: dict = {}
+
+
+@dataclass(frozen=True)
+class Job:
+    """One (configuration, skill) demonstration to make.
+
+    Args:
+        task: task name.
+        split: configuration split.
+        index: configuration index in the split.
+        seed: global configuration seed.
+        skill: skill name ('spatula', ..., or 'all').
+        profile: simulator profile name.
+        preset: optimiser preset ('fast' or 'reference').
+        iterations: Adam iterations (None = the preset's).
+        out: dataset directory.
+        torch_threads: torch threads while the job runs (default 1 in every execution mode, so
+            reductions, and hence the files, do not depend on where a job ran; None = leave as is).
+        progress: show the optimiser's progress bar.
+        horizon: action steps T (None = the task's, 50).
+    """
+
+    task: str
+    split: str
+    index: int
+    seed: int
+    skill: str
+    profile: str
+    preset: str
+    iterations: int | None
+    out: str
+    torch_threads: int | None = 1
+    progress: bool = False
+    horizon: int | None = None
+
+    @property
+    def filename(self) -> str:
+        """The trajectory file name (``data.trajectory.trajectory_filename``)."""
+        from diffskill_ros.data.trajectory import trajectory_filename
+        return trajectory_filename(self.split, self.index, self.skill)
+
+    def optimizer_seed(self) -> int:
+        """Deterministic per-job seed of the optimiser's subsample draws."""
+        return int(zlib.crc32(f"{self.task}/{self.split}/{self.index}/{self.skill}".encode()) ^ (self.seed * 7919)) & 0x7FFFFFFF
+
+
+def trajopt_config(task, job: Job):
+    """The :class:`~diffskill_ros.trajopt.TrajOptConfig` a job runs with."""
+    from diffskill_ros.trajopt.config import preset
+    kw = {"seed": job.optimizer_seed(), "progress": job.progress}
+    if job.iterations is not None:
+        kw["iterations"] = int(job.iterations)
+    return preset(job.preset, task, **kw)
+
+
+def config_hash(task_name: str, profile: str, preset: str, iterations: int | None, horizon: int | None = None) -> str:
+    """SHA-256 (16 hex) of the task config, the profile, the horizon and the optimiser settings (seed excluded)."""
+    from diffskill_ros.config import PROFILES
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.trajopt.config import preset as make_preset
+    task = load_task(task_name)
+    cfg = make_preset(preset, task, **({} if iterations is None else {"iterations": int(iterations)}))
+    d = {"task": to_dict(task), "profile": to_dict(PROFILES[profile]), "horizon": horizon or task.horizon,
+         "trajopt": {k: v for k, v in asdict(cfg).items() if k not in ("seed", "progress", "torch_threads")}}
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def get_env(task_name: str, profile: str):
+    """This process's env for (task, profile), built on first use."""
+    key = (task_name, profile)
+    if key not in _ENVS:
+        from diffskill_ros.sim.env import DoughEnv
+        from diffskill_ros.tasks import load_task
+        _ENVS[key] = DoughEnv(load_task(task_name), profile)
+    return _ENVS[key]
+
+
+def make_demo(job: Job, chash: str):
+    """Optimise, replay and record one demonstration (nothing is written).
+
+    Returns:
+        ``data.trajectory.Trajectory``.
+    """
+    from diffskill_ros.data.trajectory import Trajectory, TrajectoryMeta
+    from diffskill_ros.losses import ShapeMetric
+    from diffskill_ros.tasks.generators import make_configuration
+    from diffskill_ros.trajopt.optimizer import solve
+    from diffskill_ros.trajopt.reset_motion import reset_motion
+
+    t0 = time.perf_counter()
+    env = get_env(job.task, job.profile)
+    task = env.task
+    conf = make_configuration(task, job.split, job.index, job.seed, job.profile)
+    cfg = trajopt_config(task, job)
+    res = solve(env, conf, job.skill, cfg, horizon=job.horizon, desc=f"{job.split}[{job.index}]/{job.skill}")
+    t_opt = time.perf_counter() - t0
+
+    # Replay the best actions from the settled start, recording every step.
+    metric = ShapeMetric(task.loss)
+    metric.reset(env.particles(), np.array(conf.goal_particles), rng=cfg.seed)
+    start_tools = env.tool_states()
+    T = res.actions.shape[0]
+    rgbs, depths, tstates, parts = [], [], [], []
+
+    def record():
+        rgb, depth = env.render()
+        rgbs.append(rgb)
+        depths.append(depth)
+        tstates.append(env.tool_state_array())
+        parts.append(env.particles())
+
+    record()
+    for t in range(T):
+        env.step(res.actions[t].astype(np.float64))
+        record()
+    with torch.no_grad():
+        emd = metric.distance_torch(torch.from_numpy(np.stack(parts))).numpy().astype(np.float32)
+    ni = float((emd[0] - emd[-1]) / emd[0]) if emd[0] > 0 else float("nan")
+    goal_rgb, goal_depth = env.goal_images()
+    skill_tools = task.skill(job.skill).tools
+    rm = reset_motion(env, list(skill_tools), start_tools)
+    wall = time.perf_counter() - t0
+    slices = task.action_slices()
+    meta = TrajectoryMeta(
+        task=task.name, skill=job.skill, skill_tools=tuple(skill_tools),
+        action_tools=tuple(t.name for t in task.actuated_tools),
+        action_slices={k: (int(s.start), int(s.stop)) for k, s in slices.items()},
+        tool_names=tuple(t.name for t in task.tools), split=job.split, config_index=job.index, seed=job.seed,
+        generator_version=GENERATOR_VERSION, sim_profile=job.profile, config_hash=chash,
+        optimizer_loss=float(res.best_loss), normalized_improvement=ni, wall_time_s=float(wall),
+        extra={"preset": job.preset, "iterations": int(res.iterations), "lr": cfg.lr, "schedule": cfg.schedule,
+               "subsample": cfg.subsample, "step_stride": cfg.step_stride, "optimizer_seed": cfg.seed,
+               "best_iteration": int(res.best_iteration), "restart": res.restart,
+               "initial_loss": float(res.initial_loss), "optimizer_ni": float(res.normalized_improvement),
+               "stage": conf.stage, "configuration_generator": conf.generator_version,
+               "settle_steps": cfg.settle_steps, "reset_steps": int(rm.n_steps),
+               "reset_converged": bool(rm.converged), "reset_frame_steps": rm.frame_steps.tolist(),
+               "timings": {**{k: round(v, 3) for k, v in res.timings.items()}, "optimize_s": round(t_opt, 3),
+                           "record_s": round(wall - t_opt, 3)}})
+    return Trajectory(
+        rgb=np.stack(rgbs).astype(np.uint8), depth=np.stack(depths).astype(np.float32),
+        actions=res.actions.astype(np.float32), action_mask=res.mask.astype(np.float32),
+        tool_states=np.stack(tstates).astype(np.float32), rewards=(-emd[1:]).astype(np.float32),
+        emd=emd, goal_rgb=goal_rgb.astype(np.uint8), goal_depth=goal_depth.astype(np.float32),
+        reset_rgb=rm.rgb, reset_depth=rm.depth, reset_tool_states=rm.tool_states, meta=meta)
+
+
+def run_job(job: Job, chash: str) -> dict:
+    """Make, write (atomically) and record one demo; never raises (errors come back in the dict).
+
+    Returns:
+        {'file', 'ok', 'normalized_improvement', 'wall_time_s', 'error'}.
+    """
+    from diffskill_ros.data.manifest import record_trajectory
+    from diffskill_ros.data.trajectory import write_trajectory
+
+    old = torch.get_num_threads()
+    if job.torch_threads:
+        torch.set_num_threads(job.torch_threads)
+    t0 = time.perf_counter()
+    try:
+        traj = make_demo(job, chash)
+        path = Path(job.out) / job.filename
+        sha = write_trajectory(path, traj)
+        record_trajectory(job.out, job.filename, sha, traj.meta, traj.horizon)
+        return {"file": job.filename, "ok": True, "normalized_improvement": traj.meta.normalized_improvement,
+                "wall_time_s": time.perf_counter() - t0, "error": None, "pid": os.getpid()}
+    except Exception as e:  # noqa: BLE001 - one bad job must not stop the dataset
+        return {"file": job.filename, "ok": False, "normalized_improvement": float("nan"),
+                "wall_time_s": time.perf_counter() - t0,
+                "error": f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=4)}", "pid": os.getpid()}
+    finally:
+        torch.set_num_threads(old)

@@ -1,0 +1,132 @@
+"""Dataset generation on the tiny profile: valid files, resume after SIGKILL, report, Ray == local."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffskill_ros.data import read_trajectory, scan_dataset
+from diffskill_ros.data.manifest import Manifest
+from diffskill_ros.generate import generate
+from diffskill_ros.generate.__main__ import main as cli_main
+from diffskill_ros.generate.report import report
+
+H = 8  # action steps per demo (the pipeline is the same at T = 50)
+
+
+def _gen(out, configs, iters, **kw):
+    return generate("Lift", configs, out, skills=["spatula"], workers=0, profile="tiny", iterations=iters,
+                    progress=False, horizon=H, log=lambda s: None, **kw)
+
+
+def test_generate_files_load_back_resume_and_report(tmp_path):
+    out = tmp_path / "ds"
+    s = _gen(out, 2, 1)
+    assert s["done"] == 2 and s["failed"] == 0, s["errors"]
+    files = sorted(p.name for p in out.glob("*.npz"))
+    assert files == ["train_00000_spatula.npz", "train_00001_spatula.npz"]
+    m = Manifest.load(out)
+    assert m.task == "Lift" and m.sim_profile == "tiny" and m.config_hash and set(m.trajectories) == set(files)
+    for f in files:
+        t = read_trajectory(out / f, expected_sha256=m.trajectories[f].sha256)
+        assert t.rgb.shape == (H + 1, 64, 64, 3) and t.actions.shape == (H, 10)
+        assert t.meta.skill == "spatula" and t.meta.sim_profile == "tiny"
+        np.testing.assert_allclose(t.rewards, -t.emd[1:])
+        assert t.reset_rgb.shape[0] <= 20 and np.isfinite(t.meta.normalized_improvement)
+    # resume: nothing to do; a corrupt file and a temp leftover are redone / removed
+    assert _gen(out, 2, 1)["skipped"] == 2
+    (out / files[1]).write_bytes(b"garbage")
+    (out / ".train_00000_spatula.npz.x.tmp").write_bytes(b"partial")
+    s = _gen(out, 2, 1)
+    assert s["skipped"] == 1 and s["done"] == 1
+    scan = scan_dataset(out)
+    assert sorted(scan.valid) == files and not scan.corrupt and not scan.temp_files
+    rep = report(str(out), n_demos=2)
+    g = rep["groups"]["Lift/spatula"]
+    assert g["count"] == 2 and Path(rep["png"]).is_file()
+    assert cli_main(["report", str(out)]) == 0
+
+
+def test_cli_help_and_bad_task(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli_main(["--help"])
+    assert e.value.code == 0 and "--ray-address" in capsys.readouterr().out
+    assert cli_main(["--task", "Nope", "--configs", "1"]) == 2
+
+
+def _cmd(out, configs):
+    # --iters 0: no backward pass (its kernels would compile ~1 min in every new process);
+    # the optimiser itself is covered by test_trajopt.
+    return [sys.executable, "-m", "diffskill_ros.generate", "--task", "Lift", "--configs", str(configs),
+            "--tools", "spatula", "--workers", "0", "--profile", "tiny", "--iters", "0", "--horizon", str(H),
+            "--out", str(out), "--no-progress"]
+
+
+def test_kill9_midrun_then_resume(tmp_path):
+    out = tmp_path / "ds"
+    n = 4
+    p = subprocess.Popen(_cmd(out, n), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and len(list(out.glob("*.npz"))) < 1 and p.poll() is None:
+            time.sleep(0.2)
+        assert p.poll() is None, "generation finished before it could be killed"
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+    finally:
+        if p.poll() is None:
+            p.kill()
+    before = len(list(out.glob("*.npz")))
+    assert 1 <= before < n
+    r = subprocess.run(_cmd(out, n), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    scan = scan_dataset(out)
+    assert len(scan.valid) == n and not scan.corrupt and not scan.unlisted and not scan.missing
+    assert set(Manifest.load(out).trajectories) == set(scan.valid)
+
+
+def _same_files(a: Path, b: Path, names):
+    import json
+    for name in names:
+        ta, tb = read_trajectory(a / name), read_trajectory(b / name)
+        for k, v in ta.arrays().items():
+            np.testing.assert_array_equal(v, getattr(tb, k), err_msg=f"{name}:{k}")
+        da, db = json.loads(ta.meta.to_json()), json.loads(tb.meta.to_json())
+        for d in (da, db):
+            d.pop("wall_time_s")
+            d["extra"].pop("timings")
+        assert da == db
+
+
+def test_ray_matches_local_pool(tmp_path, monkeypatch):
+    """A local Ray on loopback (1 CPU, no dashboard), started and shut down by this test only."""
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    # Ray maps 127.0.0.1 to the machine's external IP unless "cluster mode" is off (its OSX/Windows default)
+    monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    ray = pytest.importorskip("ray")
+    import ray._private.ray_constants as rc
+    monkeypatch.setattr(rc, "ENABLE_RAY_CLUSTER", False)
+    try:
+        ctx = ray.init(num_cpus=1, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False,
+                       runtime_env={"env_vars": {k: v for k, v in os.environ.items() if k.startswith("DIFFSKILL_")}})
+    except Exception as e:  # pragma: no cover - depends on the machine
+        pytest.skip(f"a local Ray could not start here: {e}")
+    try:
+        addr = ctx.address_info["address"]
+        assert addr.startswith("127.0.0.1:")
+        s = generate("Lift", 2, tmp_path / "ray", skills=["spatula"], profile="tiny", iterations=0, progress=False,
+                     horizon=H, log=lambda s: None, ray_address=addr)
+        assert s["done"] == 2, s["errors"]
+    finally:
+        ray.shutdown()
+    s = generate("Lift", 2, tmp_path / "local", skills=["spatula"], workers=0, profile="tiny", iterations=0,
+                 progress=False, horizon=H, log=lambda s: None)
+    assert s["done"] == 2, s["errors"]
+    names = sorted(p.name for p in (tmp_path / "ray").glob("*.npz"))
+    assert len(names) == 2
+    _same_files(tmp_path / "ray", tmp_path / "local", names)
