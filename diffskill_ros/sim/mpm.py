@@ -114,6 +114,9 @@ class MPMSolver:
         self.grid_mv = vec(3, real, shape=(S,) + gshape, needs_grad=True)  # momentum
         self.grid_m = ti.field(real, shape=(S,) + gshape, needs_grad=True)
         self.grid_v = vec(3, real, shape=(S,) + gshape, needs_grad=True)   # updated velocity
+        # Per substep, the node box [lo, hi) that P2G touches. Grid work (clear, update, zeroing
+        # grads) is restricted to it: the dough covers a few percent of the scene grid.
+        self.box = ti.Vector.field(3, ti.i32, shape=(S, 2))
         self.col_pos = vec(3, real, shape=(S + 1, K), needs_grad=True)
         self.col_quat = vec(4, real, shape=(S + 1, K), needs_grad=True)
         self.col_size = vec(4, real, shape=K)
@@ -427,11 +430,41 @@ class MPMSolver:
         self.grid_v[s, I] = v_out
 
     @ti.kernel
-    def grid_op(self, s: ti.i32):
-        """Grid update: momentum -> velocity, gravity, tool contact, floor friction, slip walls."""
+    def grid_op(self, s: ti.i32, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
+        """Grid update over nodes [lo, hi): momentum -> velocity, gravity, tool contact, floor, walls."""
         ti.loop_config(serialize=self._serial)
-        for I in ti.grouped(ti.ndrange(*self._shape)):
+        for I in ti.grouped(ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2]))):
             self._grid_op_at(s, I)
+
+    @ti.func
+    def _box_at(self, s, n):
+        self.box[s, 0] = ti.Vector(self._shape, ti.i32)
+        self.box[s, 1] = ti.Vector([0, 0, 0])
+        for p in range(n):
+            base, _ = self._stencil(self.x[s, p])
+            for d in ti.static(range(3)):
+                ti.atomic_min(self.box[s, 0][d], base[d])
+                ti.atomic_max(self.box[s, 1][d], base[d] + 3)
+        for d in ti.static(range(3)):  # an empty box when there are no particles
+            self.box[s, 1][d] = ti.max(self.box[s, 1][d], self.box[s, 0][d])
+
+    @ti.kernel
+    def compute_box(self, s: ti.i32, n: ti.i32):
+        """Node box [lo, hi) of substep s's P2G stencils."""
+        self._box_at(s, n)
+
+    def grid_box(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) node box of substep s, as numpy int vectors."""
+        b = self.box.to_numpy()[s]
+        return b[0], b[1]
+
+    @ti.func
+    def _clear_box(self, s):
+        # One node more on each side: the contact-normal mass gradient reads the neighbours.
+        lo = ti.max(self.box[s, 0] - 1, 0)
+        hi = ti.min(self.box[s, 1] + 1, ti.Vector(self._shape, ti.i32))
+        for I in ti.grouped(ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2]))):
+            self._clear_grid_at(s, I)
 
     @ti.func
     def _g2p_at(self, s, p):
@@ -467,11 +500,12 @@ class MPMSolver:
                 self._compute_F_tmp_at(s, p)
                 self._svd_at(s, p)
                 self._plasticity_stress_at(s, p)
-            for I in ti.grouped(ti.ndrange(*self._shape)):
-                self._clear_grid_at(s, I)
+            self._box_at(s, n)
+            self._clear_box(s)
             for p in range(n):
                 self._p2g_at(s, p)
-            for I in ti.grouped(ti.ndrange(*self._shape)):
+            lo, hi = self.box[s, 0], self.box[s, 1]
+            for I in ti.grouped(ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2]))):
                 self._grid_op_at(s, I)
             for p in range(n):
                 self._g2p_at(s, p)
@@ -483,8 +517,9 @@ class MPMSolver:
         self.svd(s, n)
         self.plasticity_stress(s, n)
         self.clear_grid(s)
+        self.compute_box(s, n)
         self.p2g(s, n)
-        self.grid_op(s)
+        self.grid_op(s, *self.grid_box(s))
         self.g2p(s, n)
 
     def run(self) -> None:
@@ -614,17 +649,44 @@ class MPMSolver:
                     M[i, j] = 0.5 * (a[i, j] + b[i, j]) / gap + 0.5 * (a[i, j] - b[i, j]) / tot
             self.F_tmp.grad[s, p] += U @ M @ V.transpose()
 
-    def zero_grads(self) -> None:
-        """Zero every gradient field before a backward pass."""
-        for f in (self.x, self.v, self.C, self.F, self.F_tmp, self.U, self.V, self.sig, self.affine,
-                  self.grid_mv, self.grid_m, self.grid_v, self.col_pos, self.col_quat):
-            f.grad.fill(0)
+    @ti.kernel
+    def _zero_grads(self, n: ti.i32):
+        # Only what the backward reads: n particles (not the capacity), each substep's grid box.
+        ti.loop_config(serialize=self._serial)
+        for f, p in ti.ndrange(self.S + 2, n):
+            self.x.grad[f, p] = ti.Vector([0.0, 0.0, 0.0])
+            self.v.grad[f, p] = ti.Vector([0.0, 0.0, 0.0])
+            self.C.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
+            self.F.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
+        ti.loop_config(serialize=self._serial)
+        for s, p in ti.ndrange(self.S, n):
+            self.F_tmp.grad[s, p] = ti.Matrix.zero(self.real, 3, 3)
+            self.U.grad[s, p] = ti.Matrix.zero(self.real, 3, 3)
+            self.V.grad[s, p] = ti.Matrix.zero(self.real, 3, 3)
+            self.affine.grad[s, p] = ti.Matrix.zero(self.real, 3, 3)
+            self.sig.grad[s, p] = ti.Vector([0.0, 0.0, 0.0])
+        ti.loop_config(serialize=True)
+        for s in range(self.S):
+            lo = ti.max(self.box[s, 0] - 1, 0)
+            hi = ti.min(self.box[s, 1] + 1, ti.Vector(self._shape, ti.i32))
+            for I in ti.grouped(ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2]))):
+                self.grid_mv.grad[s, I] = ti.Vector([0.0, 0.0, 0.0])
+                self.grid_v.grad[s, I] = ti.Vector([0.0, 0.0, 0.0])
+                self.grid_m.grad[s, I] = 0.0
+        ti.loop_config(serialize=self._serial)
+        for f, c in ti.ndrange(self.S + 1, self.col_pos.shape[1]):
+            self.col_pos.grad[f, c] = ti.Vector([0.0, 0.0, 0.0])
+            self.col_quat.grad[f, c] = ti.Vector([0.0, 0.0, 0.0, 0.0])
 
-    def substep_grad(self, s: int) -> None:
+    def zero_grads(self) -> None:
+        """Zero the gradients the backward pass accumulates into (after the forward recompute)."""
+        self._zero_grads(self.n)
+
+    def substep_grad(self, s: int, box: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Backward of substep s (requires the forward tape of frames 0..S and grads of frame s+1)."""
         n = self.n
         self.g2p_grad(s, n)
-        self.grid_op.grad(s)
+        self.grid_op.grad(s, *(box if box is not None else self.grid_box(s)))
         self.p2g_grad(s, n)
         self.plasticity_stress.grad(s, n)
         self.svd_grad(s, n)
@@ -632,6 +694,7 @@ class MPMSolver:
 
     def run_grad(self) -> None:
         """Backward of a whole action step: grads at frame S -> grads at frame 0 and collider poses."""
+        boxes = self.box.to_numpy()
         for s in reversed(range(self.S)):
-            self.substep_grad(s)
+            self.substep_grad(s, (boxes[s, 0], boxes[s, 1]))
 
