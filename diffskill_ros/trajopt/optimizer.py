@@ -122,9 +122,10 @@ def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarra
 
     task = env.task
     T = int(horizon or task.horizon)
-    goal = env.goal_particles() if goal is None else np.asarray(goal, np.float32)
+    goal = env.goal_particles() if goal is None else goal
     if goal is None:
         raise ValueError("no goal: reset the env with a configuration or pass goal=")
+    goal = np.array(goal, np.float32)  # a writable copy (configuration arrays are read-only)
     if skill is None:
         names = [s.name for s in task.skills]
         contact = task.skill("all").contact if "all" in names else ()
@@ -248,7 +249,7 @@ def solve(env, configuration, skill: str | None, cfg: TrajOptConfig, horizon: in
     task = env.task
     T = int(horizon or task.horizon)
     metric = ShapeMetric(task.loss)
-    metric.reset(env.particles(), configuration.goal_particles, rng=cfg.seed)
+    metric.reset(env.particles(), np.array(configuration.goal_particles), rng=cfg.seed)
     best: TrajOptResult | None = None
     best_drop = -math.inf
     iterations = 0
