@@ -596,17 +596,22 @@ class MPMSolver:
         for p in range(n):
             base, fx = self._stencil(self.x[s, p])
             w, dw = _bspline(fx)
+            # Runtime stencil loop (this is a hand-written adjoint, not Taichi autodiff, so runtime
+            # loops are safe): it compiles in ~2 s instead of ~14 s unrolled and runs faster here
+            # (a gather). G2P's adjoint stays unrolled: its atomic scatter is slower as a loop.
+            W = ti.Matrix.rows([w[0], w[1], w[2]])
+            dW = ti.Matrix.rows([dw[0], dw[1], dw[2]])
             mv = self._p_mass * self.v[s, p]
             A = self.affine[s, p]
             gv = ti.Vector([0.0, 0.0, 0.0])
             gA = ti.Matrix.zero(self.real, 3, 3)
             gfx = ti.Vector([0.0, 0.0, 0.0])
-            for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
+            for i, j, k in ti.ndrange(3, 3, 3):
                 off = ti.Vector([i, j, k])
                 dpos = (ti.cast(off, self.real) - fx) * self._dx
-                weight = w[i][0] * w[j][1] * w[k][2]
-                grad_w = ti.Vector([dw[i][0] * w[j][1] * w[k][2], w[i][0] * dw[j][1] * w[k][2],
-                                    w[i][0] * w[j][1] * dw[k][2]])
+                weight = W[i, 0] * W[j, 1] * W[k, 2]
+                grad_w = ti.Vector([dW[i, 0] * W[j, 1] * W[k, 2], W[i, 0] * dW[j, 1] * W[k, 2],
+                                    W[i, 0] * W[j, 1] * dW[k, 2]])
                 gmv = self.grid_mv.grad[s, base + off]
                 gm = self.grid_m.grad[s, base + off]
                 gv += (weight * self._p_mass) * gmv
