@@ -9,6 +9,6 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null
 .venv/bin/python -m pip install -q "torch==2.13.0"
-.venv/bin/python -m pip install -q -e ".[ros,rl,dev]"
+.venv/bin/python -m pip install -q -e ".[ros,rl,ray,dev]"
 .venv/bin/python -c "import torch, taichi, rclpy; assert torch.__version__.startswith('2.13.0'), torch.__version__" \
   2>&1 | grep -v '^\[Taichi\]' || true

@@ -270,6 +270,7 @@ def atomic_write_bytes(path: str | os.PathLike, write_fn) -> None:
             write_fn(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; datasets are shared between users and workers
         os.replace(tmp, path)
     except BaseException:
         try:

@@ -72,8 +72,8 @@ class ShapeMetric:
             rng: generator or seed for the subsample draw.
         """
         rng = np.random.default_rng(rng) if not isinstance(rng, np.random.Generator) else rng
-        x0 = torch.as_tensor(np.asarray(init_particles), dtype=torch.float32)
-        g = torch.as_tensor(np.asarray(goal_particles), dtype=torch.float32)
+        x0 = torch.as_tensor(np.array(init_particles, dtype=np.float32))  # copy: inputs may be read-only
+        g = torch.as_tensor(np.array(goal_particles, dtype=np.float32))
         self.idx = subsample_indices(len(x0), self.loss.subsample, rng)
         self.goal_idx = subsample_indices(len(g), self.loss.subsample, rng)
         self.goal = g[torch.from_numpy(self.goal_idx)]
@@ -92,7 +92,7 @@ class ShapeMetric:
     def distance(self, particles) -> float:
         """Distance (metres, float) of (N, 3) particles to the goal on the fixed subsample."""
         with torch.no_grad():
-            return float(self.distance_torch(torch.as_tensor(np.asarray(particles), dtype=torch.float32)))
+            return float(self.distance_torch(torch.as_tensor(np.array(particles, dtype=np.float32))))
 
     def normalized_improvement(self, particles) -> float:
         """(d_0 - d) / d_0 for the current particles."""

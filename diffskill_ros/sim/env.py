@@ -279,6 +279,11 @@ class DoughEnv:
         return [ColliderView(c.name, c.kind, tuple(c.size), tuple(map(float, pos[i])), tuple(map(float, quat[i])))
                 for i, c in enumerate(self.rig.colliders)]
 
+    def render_snapshot(self, particles: np.ndarray, collider_pos: np.ndarray, collider_quat: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """Render stored particles (N, 3) with stored collider poses (K, 3), (K, 4) (e.g. a replay)."""
+        return self._render(particles, self.collider_views(collider_pos, collider_quat))
+
     def _render(self, particles: np.ndarray, colliders: list) -> tuple[np.ndarray, np.ndarray]:
         if self._renderer is None:
             from diffskill_ros.render import Renderer

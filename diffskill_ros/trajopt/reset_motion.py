@@ -193,7 +193,7 @@ def reset_motion(env, tools: list[str], target: dict, max_steps: int = MAX_STEPS
         x, pos, quat, tsa = snaps[i]
         ts[j] = tsa
         if render:
-            rgb[j], depth[j] = env._render(x, env.collider_views(pos, quat))
+            rgb[j], depth[j] = env.render_snapshot(x, pos, quat)
     A = env.action_dim
     return ResetMotion(rgb=rgb, depth=depth, tool_states=ts,
                        actions=np.asarray(actions, np.float32).reshape(-1, A), frame_steps=keep.astype(np.int64),
