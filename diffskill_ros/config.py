@@ -125,6 +125,8 @@ class PhysicsConfig:
         scene_lo, scene_hi: the box the grid covers when the profile restricts the grid, metres.
         quality_multiplier: refines dx and dt (CutRearrange 1.25).
         particle_lower_bound_cells: particles are clamped to y >= this many dx (CutRearrange 1).
+        penetration_correction: fraction of its depth (capped at dx) per substep by which dough
+            inside a knife is pushed out along the blade normal (ours; 0 = the original's contact).
     """
 
     gravity: Vec3 = (0.0, -20.0, 0.0)
@@ -137,6 +139,7 @@ class PhysicsConfig:
     scene_hi: Vec3 = (1.0, 1.0, 1.0)
     quality_multiplier: float = 1.0
     particle_lower_bound_cells: float = 0.0
+    penetration_correction: float = 0.02
     material: MaterialConfig = field(default_factory=MaterialConfig)
 
     @property

@@ -25,7 +25,7 @@ import taichi as ti
 
 from diffskill_ros.config import PhysicsConfig, Resolution
 from diffskill_ros.sim.backend import init_taichi, real_dtype
-from diffskill_ros.sim.sdf import CAPSULE, quat_rotate, quat_rotate_inv, sdf_normal_static
+from diffskill_ros.sim.sdf import BOX, KNIFE, quat_rotate, quat_rotate_inv, sdf_normal_static
 
 
 class SimulationDiverged(RuntimeError):
@@ -378,7 +378,7 @@ class MPMSolver:
             local = quat_rotate_inv(q0, xw - pos0)
             vc = (quat_rotate(q1, local) + pos1 - xw) / self._dt
             nrm = quat_rotate(q1, n_local)
-            if ti.static(kind != CAPSULE):
+            if ti.static(kind == BOX):
                 # In or near a box thinner than the B-spline support the face normal may point away from
                 # the dough; the grid-mass gradient says which side the dough is on. Without this
                 # flip a lifting spatula scoops the dough below it (measured at dx = 1/32, 1/48).
@@ -390,7 +390,14 @@ class MPMSolver:
             if vn < 0:
                 vt_norm = vt.norm(1e-20)
                 vt = vt * (ti.max(0.0, vt_norm + mu * vn) / vt_norm)
-            out = vc + (1.0 - influence) * vr + influence * vt
+            # Grid contact lets particles between nodes slip into a fast tool (a knife passing the
+            # dough's floor layer); expel them, a fraction of the depth (<= dx) per substep. Measured
+            # on a CutRearrange cut: 66 particles left inside the blade's path without, 7 with.
+            # (One assignment, no nested branch: Taichi 1.7 autodiff mishandles nested local stores.)
+            # Knife only: for pressing tools the original contact already matches (press test).
+            k_push = ti.static(self.physics.penetration_correction if kind == KNIFE else 0.0)
+            push = k_push * ti.min(ti.max(-phi, 0.0), self._dx) / self._dt
+            out = vc + (1.0 - influence) * vr + influence * vt + push * nrm
         return out
 
     @ti.func

@@ -101,7 +101,7 @@ def test_gradient_wrt_initial_tool_pose(env):
     p0 = torch.tensor([0.64, 0.15, 0.5], dtype=torch.float64)
     pr = p0.clone().requires_grad_()
     loss(pr).backward()
-    eps, fds = 1e-5, []
+    eps, fds = 1e-6, []  # contact active sets change within +-1e-5 here: stay inside one smooth piece
     for j in range(3):
         pp, pm = p0.clone(), p0.clone()
         pp[j] += eps

@@ -190,3 +190,24 @@ def test_envs_sharing_a_solver_keep_their_own_dough(task, env):
     assert env.n_particles == 200 and np.array_equal(env.particles(), mine)
     env.step(a)
     assert other.n_particles == 150 and other.particles()[:, 0].mean() < 0.5
+
+
+def test_knife_cuts_the_dough_in_two():
+    from diffskill_ros.tasks.generators import make_configuration
+    task = load_task("CutRearrange")
+    cfg = next(c for c in (make_configuration(task, "train", i) for i in range(30)) if c.stage.startswith("uncut"))
+    env = DoughEnv(task, "cpu")
+    env.reset(cfg)
+    knife = env.tool_states()["knife"]
+    cut_x = 0.5 + 0.3 * env.res.dx  # off the node plane, so no face-normal tie at the blade's centre
+    env.set_tool_state("knife", dataclasses.replace(knife, pos=np.array([cut_x, *knife.pos[1:]])))
+    a = np.zeros(env.action_dim)
+    iy = task.action_slices()["knife"].start + 1
+    for u, n in ((-0.5, 20), (0.5, 20)):  # down through the dough to the floor, and back up
+        a[iy] = u
+        for _ in range(n):
+            env.step(a)
+    x = env.particles()
+    left, right = (x[:, 0] < cut_x).sum(), (x[:, 0] > cut_x).sum()
+    assert (np.abs(x[:, 0] - cut_x) < 0.01).sum() < 0.01 * len(x), "dough left in the blade's path"
+    assert min(left, right) > 0.3 * len(x), (left, right)
