@@ -140,71 +140,46 @@ class MPMSolver:
         npdt = np.float64 if self.real == ti.f64 else np.float32
         full = lambda a, shape: np.ascontiguousarray(np.concatenate([a, np.zeros((self.capacity - n,) + shape)]).astype(npdt))  # noqa: E731
         eye = np.broadcast_to(np.eye(3), (n, 3, 3))
-        self._load_frame(frame, full(x, (3,)), full(np.zeros((n, 3)) if v is None else v, (3,)),
-                         full(np.zeros((n, 3, 3)) if C is None else C, (3, 3)),
-                         full(eye if F is None else F, (3, 3)))
+        # The whole capacity: unused slots get zeros (never read, but never stale NaN either).
+        self._arrays_to_fields(frame, self.capacity, *self._state(), full(x, (3,)),
+                               full(np.zeros((n, 3)) if v is None else v, (3,)),
+                               full(np.zeros((n, 3, 3)) if C is None else C, (3, 3)),
+                               full(eye if F is None else F, (3, 3)))
 
     @ti.kernel
-    def _load_frame(self, f: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(), C: ti.types.ndarray(),
-                    F: ti.types.ndarray()):
-        ti.loop_config(serialize=self._serial)
-        for p in range(self.capacity):
-            for i in ti.static(range(3)):
-                self.x[f, p][i] = x[p, i]
-                self.v[f, p][i] = v[p, i]
-                for j in ti.static(range(3)):
-                    self.C[f, p][i, j] = C[p, i, j]
-                    self.F[f, p][i, j] = F[p, i, j]
-
-    @ti.kernel
-    def _read_frame(self, f: ti.i32, n: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(),
-                    C: ti.types.ndarray(), F: ti.types.ndarray()):
+    def _fields_to_arrays(self, f: ti.i32, n: ti.i32, X: ti.template(), V: ti.template(), Cf: ti.template(),
+                          Ff: ti.template(), x: ti.types.ndarray(), v: ti.types.ndarray(),
+                          C: ti.types.ndarray(), F: ti.types.ndarray()):
+        # X..Ff are the state fields (self.x, ...) or their gradients (self.x.grad, ...).
         ti.loop_config(serialize=self._serial)
         for p in range(n):
             for i in ti.static(range(3)):
-                x[p, i] = self.x[f, p][i]
-                v[p, i] = self.v[f, p][i]
+                x[p, i] = X[f, p][i]
+                v[p, i] = V[f, p][i]
                 for j in ti.static(range(3)):
-                    C[p, i, j] = self.C[f, p][i, j]
-                    F[p, i, j] = self.F[f, p][i, j]
+                    C[p, i, j] = Cf[f, p][i, j]
+                    F[p, i, j] = Ff[f, p][i, j]
 
     @ti.kernel
-    def _write_frame(self, f: ti.i32, n: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(),
-                     C: ti.types.ndarray(), F: ti.types.ndarray()):
+    def _arrays_to_fields(self, f: ti.i32, n: ti.i32, X: ti.template(), V: ti.template(), Cf: ti.template(),
+                          Ff: ti.template(), x: ti.types.ndarray(), v: ti.types.ndarray(),
+                          C: ti.types.ndarray(), F: ti.types.ndarray()):
         ti.loop_config(serialize=self._serial)
         for p in range(n):
             for i in ti.static(range(3)):
-                self.x[f, p][i] = x[p, i]
-                self.v[f, p][i] = v[p, i]
+                X[f, p][i] = x[p, i]
+                V[f, p][i] = v[p, i]
                 for j in ti.static(range(3)):
-                    self.C[f, p][i, j] = C[p, i, j]
-                    self.F[f, p][i, j] = F[p, i, j]
+                    Cf[f, p][i, j] = C[p, i, j]
+                    Ff[f, p][i, j] = F[p, i, j]
 
-    @ti.kernel
-    def _read_grad(self, f: ti.i32, n: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(),
-                   C: ti.types.ndarray(), F: ti.types.ndarray()):
-        ti.loop_config(serialize=self._serial)
-        for p in range(n):
-            for i in ti.static(range(3)):
-                x[p, i] = self.x.grad[f, p][i]
-                v[p, i] = self.v.grad[f, p][i]
-                for j in ti.static(range(3)):
-                    C[p, i, j] = self.C.grad[f, p][i, j]
-                    F[p, i, j] = self.F.grad[f, p][i, j]
+    def _state(self) -> tuple:
+        return self.x, self.v, self.C, self.F
 
-    @ti.kernel
-    def _write_grad(self, f: ti.i32, n: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(),
-                    C: ti.types.ndarray(), F: ti.types.ndarray()):
-        ti.loop_config(serialize=self._serial)
-        for p in range(n):
-            for i in ti.static(range(3)):
-                self.x.grad[f, p][i] = x[p, i]
-                self.v.grad[f, p][i] = v[p, i]
-                for j in ti.static(range(3)):
-                    self.C.grad[f, p][i, j] = C[p, i, j]
-                    self.F.grad[f, p][i, j] = F[p, i, j]
+    def _grads(self) -> tuple:
+        return self.x.grad, self.v.grad, self.C.grad, self.F.grad
 
-    def _buffers(self, like=None):
+    def _buffers(self):
         n = self.n
         npdt = np.float64 if self.real == ti.f64 else np.float32
         return (np.empty((n, 3), npdt), np.empty((n, 3), npdt), np.empty((n, 3, 3), npdt), np.empty((n, 3, 3), npdt))
@@ -212,22 +187,22 @@ class MPMSolver:
     def read_frame(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(x (n,3), v (n,3), C (n,3,3), F (n,3,3)) at ``frame`` as fresh numpy arrays."""
         bufs = self._buffers()
-        self._read_frame(frame, self.n, *bufs)
+        self._fields_to_arrays(frame, self.n, *self._state(), *bufs)
         return bufs
 
     def write_frame(self, frame: int, x, v, C, F) -> None:
         """Set the state of the current n particles at ``frame`` (numpy arrays or CPU tensors)."""
-        self._write_frame(frame, self.n, *(np.ascontiguousarray(a) for a in (x, v, C, F)))
+        self._arrays_to_fields(frame, self.n, *self._state(), *(np.ascontiguousarray(a) for a in (x, v, C, F)))
 
     def read_grad(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Gradients of x, v, C, F at ``frame``."""
         bufs = self._buffers()
-        self._read_grad(frame, self.n, *bufs)
+        self._fields_to_arrays(frame, self.n, *self._grads(), *bufs)
         return bufs
 
     def write_grad(self, frame: int, gx, gv, gC, gF) -> None:
         """Seed the gradients of x, v, C, F at ``frame``."""
-        self._write_grad(frame, self.n, *(np.ascontiguousarray(a) for a in (gx, gv, gC, gF)))
+        self._arrays_to_fields(frame, self.n, *self._grads(), *(np.ascontiguousarray(a) for a in (gx, gv, gC, gF)))
 
     def collider_grads(self) -> tuple[np.ndarray, np.ndarray]:
         """Gradients w.r.t. collider poses: pos (S+1, K, 3), quat (S+1, K, 4)."""
