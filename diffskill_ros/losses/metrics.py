@@ -17,6 +17,13 @@ from diffskill_ros.config import LossConfig, TaskConfig
 from diffskill_ros.losses.sinkhorn import loss_kwargs, sinkhorn_distance, subsample_indices
 
 
+def _as_f32(a) -> torch.Tensor:
+    """A float32 tensor copy of an array or tensor (copies: inputs may be read-only numpy views)."""
+    if isinstance(a, torch.Tensor):
+        return a.detach().to(torch.float32).clone()
+    return torch.from_numpy(np.array(a, dtype=np.float32))
+
+
 def normalized_improvement(d0: Any, dT: Any) -> Any:
     """(d0 - dT) / d0, elementwise for arrays/tensors.
 
@@ -72,8 +79,8 @@ class ShapeMetric:
             rng: generator or seed for the subsample draw.
         """
         rng = np.random.default_rng(rng) if not isinstance(rng, np.random.Generator) else rng
-        x0 = torch.as_tensor(np.array(init_particles, dtype=np.float32))  # copy: inputs may be read-only
-        g = torch.as_tensor(np.array(goal_particles, dtype=np.float32))
+        x0 = _as_f32(init_particles)
+        g = _as_f32(goal_particles)
         self.idx = subsample_indices(len(x0), self.loss.subsample, rng)
         self.goal_idx = subsample_indices(len(g), self.loss.subsample, rng)
         self.goal = g[torch.from_numpy(self.goal_idx)]
@@ -92,7 +99,7 @@ class ShapeMetric:
     def distance(self, particles) -> float:
         """Distance (metres, float) of (N, 3) particles to the goal on the fixed subsample."""
         with torch.no_grad():
-            return float(self.distance_torch(torch.as_tensor(np.array(particles, dtype=np.float32))))
+            return float(self.distance_torch(_as_f32(particles)))
 
     def normalized_improvement(self, particles) -> float:
         """(d_0 - d) / d_0 for the current particles."""
