@@ -42,7 +42,9 @@ class TrainConfig:
     seed: int = 0
     split_seed: int = 42
     val_fraction: float = 0.1
-    vae_epochs: int = 20
+    # 20 epochs left the VAE at the mean scene on a 48-demo LiftSpread set (recon MSE 0.0054, no
+    # dough); 100 reconstruct dough and tools (0.0018), ~4 min on this CPU.
+    vae_epochs: int = 100
     skill_epochs: int = 30
     bc_epochs: int = 30
     vae_batch_size: int = 64
