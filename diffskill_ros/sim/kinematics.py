@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from diffskill_ros.config import TaskConfig, ToolSpec
-from diffskill_ros.sim.sdf import BOX, CAPSULE, KIND_IDS, KNIFE  # noqa: F401  (re-exported ids)
+from diffskill_ros.sim.sdf import BOX, KIND_IDS
 
 UP = (0.0, 1.0, 0.0)
 

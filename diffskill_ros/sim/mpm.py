@@ -208,11 +208,6 @@ class MPMSolver:
         """Gradients w.r.t. collider poses: pos (S+1, K, 3), quat (S+1, K, 4)."""
         return self.col_pos.grad.to_numpy()[:, : self.K], self.col_quat.grad.to_numpy()[:, : self.K]
 
-    def read(self, frame: int) -> dict[str, np.ndarray]:
-        """Particle state at ``frame`` as numpy arrays x (n,3), v (n,3), C (n,3,3), F (n,3,3)."""
-        n = self.n
-        return {k: getattr(self, k).to_numpy()[frame, :n] for k in ("x", "v", "C", "F")}
-
     def set_collider_poses(self, pos: np.ndarray, quat: np.ndarray) -> None:
         """Collider poses for substeps 0..S: pos (S+1, K, 3), quat (S+1, K, 4) (w, x, y, z)."""
         if self.K == 0:
