@@ -33,6 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--task", default=d.task, help=f"task name (default {d.task})")
     ap.add_argument("--method", default=d.method, choices=METHODS, help=f"method (default {d.method})")
     ap.add_argument("--configs", type=int, default=d.configs, help=f"number of configurations (default {d.configs})")
+    ap.add_argument("--start", type=int, default=d.start,
+                    help="first configuration index (default 0); runs over disjoint ranges can share --out")
+    ap.add_argument("--fresh", action="store_true",
+                    help="rerun every episode (default: reuse finished episodes with the same settings)")
     ap.add_argument("--split", default=d.split, help=f"configuration split (default {d.split})")
     ap.add_argument("--seed", type=int, default=d.seed, help="configuration seed (default 0)")
     ap.add_argument("--profile", default=d.profile, help=f"simulator profile (default {d.profile})")
@@ -58,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(a: argparse.Namespace) -> EvalConfig:
     """EvalConfig from parsed arguments."""
     return EvalConfig(
-        task=a.task, method=a.method, configs=a.configs, split=a.split, seed=a.seed, profile=a.profile,
+        task=a.task, method=a.method, configs=a.configs, start=a.start, split=a.split, seed=a.seed, profile=a.profile,
         models=a.models, out=a.out, through_ros=a.through_ros,
         planner=PlannerConfig(horizon=a.horizon, n_seeds=a.seeds, iterations=a.iterations, lr=a.lr, dtype=a.dtype),
         executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps), threads=a.threads,
@@ -66,8 +70,23 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         rl_run=a.rl_run)
 
 
-def run_evaluation(cfg: EvalConfig, log=print) -> dict[str, Any]:
-    """Evaluate ``cfg.method`` on ``cfg.configs`` configurations; returns the run's JSON document.
+def _load_episode(path: Path, fingerprint: str) -> dict[str, Any] | None:
+    """The finished episode row at ``path`` if it was made with the same settings, else None."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None  # absent or unreadable (a kill mid-write leaves only a temp file): rerun it
+    if not isinstance(doc, dict) or doc.get("fingerprint") != fingerprint or not isinstance(doc.get("row"), dict):
+        return None
+    return doc["row"]
+
+
+def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str, Any]:
+    """Evaluate ``cfg.method`` on configurations ``cfg.indices()``; returns the run's JSON document.
+
+    Each finished episode's row is written atomically to ``<media>/config_<i>.json`` together
+    with :meth:`EvalConfig.fingerprint`; a later run with the same settings reuses it (unless
+    ``fresh``), so a killed evaluation resumes and disjoint ``start`` ranges can run in parallel.
 
     Raises:
         FileNotFoundError / CheckpointError: models missing (see scripts/train_bundled.sh).
@@ -76,7 +95,8 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict[str, Any]:
     import torch
 
     from diffskill_ros.evaluation.episode import EpisodeRunner, Episode, score_frames
-    from diffskill_ros.evaluation.report import plan_figure, write_run, write_video
+    from diffskill_ros.data.trajectory import atomic_write_bytes
+    from diffskill_ros.evaluation.report import json_default, plan_figure, write_run, write_video
     from diffskill_ros.losses import success
     from diffskill_ros.models import load_skill_models
     from diffskill_ros.tasks import load_task
@@ -96,7 +116,15 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict[str, Any]:
     media = out / f"{cfg.task}_{cfg.method}{'_ros' if cfg.through_ros else ''}"
     rows = []
     runner = env = None
-    for i in range(cfg.configs):
+    fingerprint = cfg.fingerprint()
+    for i in cfg.indices():
+        row_path = media / f"config_{i}.json"
+        row = None if fresh else _load_episode(row_path, fingerprint)
+        if row is not None:
+            rows.append(row)
+            log(f"{cfg.task} {cfg.method} config {i}: NI {row['normalized_improvement']:.3f} (finished earlier, "
+                f"{row_path})")
+            continue
         conf = make_configuration(task, cfg.split, i, cfg.seed, profile=cfg.profile)
         if cfg.through_ros:
             ros = importlib.import_module("ros_tools.episode")
@@ -115,6 +143,8 @@ def run_evaluation(cfg: EvalConfig, log=print) -> dict[str, Any]:
         if cfg.video:
             write_video(media / f"config_{i}.mp4", ep, cfg.fps)
         rows.append(ep.summary())
+        atomic_write_bytes(row_path, lambda f: f.write(json.dumps({"fingerprint": fingerprint, "row": rows[-1]},
+                                                                  default=json_default).encode()))
         log(f"{cfg.task} {cfg.method} config {i} ({conf.stage}): NI {ep.final_ni:.3f}"
             f"{' success' if ep.success else ''}, plan {(ep.plan or {}).get('skills')}, {ep.wall_s:.1f} s")
     meta = {"config": dataclasses.asdict(cfg), "models": str(cfg.models_dir()), "media": str(media)}
@@ -133,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"evaluate: {exc}", file=sys.stderr)
         return 2
     try:
-        doc = run_evaluation(cfg)
+        doc = run_evaluation(cfg, fresh=a.fresh)
     except (FileNotFoundError, RuntimeError) as exc:
         print(f"evaluate: {exc}", file=sys.stderr)
         return 1

@@ -12,34 +12,46 @@ import socket
 import tempfile
 from pathlib import Path
 
-_PROFILE_FILE = Path(__file__).with_name("fastdds_profile.xml")
+#: Fast DDS profile for same-host stacks and tests (docs: shared/ros_interfaces.md B.3.4).
+#: - participant: fast initial announcements remove LOCALHOST mode's 2.5-3.5 s discovery tail.
+#: - writer heartbeat 2 ms (Fast DDS default 3 s) and reader heartbeat response 0 s (default 5 ms):
+#:   a reliable sample whose piggy-backed ack is missed is otherwise acknowledged only at the next
+#:   periodic heartbeat, so ``wait_for_all_acked`` (lockstep: the sim must hold a command before
+#:   ``/sim/step``) took 3 s on ~40% of publishes (measured: p90 2953 ms -> 2.5 ms). Heartbeats
+#:   are only sent while a sample is unacknowledged, so idle writers cost nothing.
+PROFILE_XML = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <participant profile_name="fast_discovery" is_default_profile="true">
+    <rtps>
+      <builtin>
+        <discovery_config>
+          <initialAnnouncements><count>20</count><period><nanosec>100000000</nanosec></period></initialAnnouncements>
+          <leaseAnnouncement><sec>1</sec></leaseAnnouncement>
+          <leaseDuration><sec>10</sec></leaseDuration>
+        </discovery_config>
+      </builtin>
+    </rtps>
+  </participant>
+  <data_writer profile_name="prompt_heartbeats" is_default_profile="true">
+    <times><heartbeatPeriod><sec>0</sec><nanosec>2000000</nanosec></heartbeatPeriod></times>
+  </data_writer>
+  <data_reader profile_name="prompt_acknacks" is_default_profile="true">
+    <times><heartbeatResponseDelay><sec>0</sec><nanosec>0</nanosec></heartbeatResponseDelay></times>
+  </data_reader>
+</profiles>
+"""
 
 
 def fastdds_profile() -> Path:
-    """Path of the Fast DDS profile that removes LOCALHOST mode's 2.5-3.5 s discovery tail.
-
-    The file ships next to this module; where an install lacks it (no package data), the same
-    XML is written once to the temp directory.
-    """
-    if _PROFILE_FILE.exists():
-        return _PROFILE_FILE
-    out = Path(tempfile.gettempdir()) / "diffskill_ros_fastdds_profile.xml"
+    """Path of a file holding :data:`PROFILE_XML` (written once per content to the temp directory)."""
+    import hashlib
+    digest = hashlib.sha256(PROFILE_XML.encode()).hexdigest()[:12]
+    out = Path(tempfile.gettempdir()) / f"diffskill_ros_fastdds_profile_{digest}.xml"
     if not out.exists():
-        out.write_text(_PROFILE_XML)
+        tmp = out.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(PROFILE_XML)
+        os.replace(tmp, out)  # concurrent first writers never leave a half file
     return out
-
-
-_PROFILE_XML = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <participant profile_name="fast_discovery" is_default_profile="true">
-    <rtps><builtin><discovery_config>
-      <initialAnnouncements><count>20</count><period><nanosec>100000000</nanosec></period></initialAnnouncements>
-      <leaseAnnouncement><sec>1</sec></leaseAnnouncement>
-      <leaseDuration><sec>10</sec></leaseDuration>
-    </discovery_config></builtin></rtps>
-  </participant>
-</profiles>
-"""
 
 
 def default_ros_env(env: dict | None = None) -> dict:

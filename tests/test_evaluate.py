@@ -32,7 +32,8 @@ def tiny_models(tmp_path_factory):
 
 
 def tiny_config(models, out, method="diffskill", **kw):
-    return EvalConfig(task="LiftSpread", method=method, configs=1, profile="tiny", models=str(models), out=str(out),
+    kw.setdefault("configs", 1)
+    return EvalConfig(task="LiftSpread", method=method, profile="tiny", models=str(models), out=str(out),
                       planner=PlannerConfig(n_seeds=8, iterations=3, dtype="float32"),
                       executor=ExecutorConfig(max_steps=2, zero_steps=1), ni_every=100, **kw)
 
@@ -85,3 +86,29 @@ def test_baselines_and_ablations_run(tiny_models, tmp_path, method):
     if method == "bc":
         assert ep["plan"]["skills"] == ["bc"] and 2 <= ep["steps"] <= 2 * 2 + 1
     assert "Ablations" in (tmp_path / "table.md").read_text() or method == "bc"
+
+
+def test_episodes_resume_and_ranges_merge(tiny_models, tmp_path):
+    """A run keeps each finished episode; a later run with the same settings reuses it, not a changed one."""
+    quiet = dict(figure=False, video=False)
+    logs = []
+    second = run_evaluation(tiny_config(tiny_models, tmp_path, start=1, **quiet), log=logs.append)
+    assert [e["index"] for e in second["episodes"]] == [1]
+    row1 = tmp_path / "LiftSpread_diffskill" / "config_1.json"
+    assert json.loads(row1.read_text())["row"]["index"] == 1
+    logs.clear()
+    both = run_evaluation(tiny_config(tiny_models, tmp_path, configs=2, **quiet), log=logs.append)
+    assert [e["index"] for e in both["episodes"]] == [0, 1] and both["n"] == 2
+    assert sum("finished earlier" in m for m in logs) == 1 and "config 1:" in next(m for m in logs if "earlier" in m)
+    assert both["episodes"][1] == second["episodes"][0]
+    # a torn file is rerun, and so is every episode when a setting that changes results changes
+    row1.write_text('{"fingerprint": ')
+    logs.clear()
+    run_evaluation(tiny_config(tiny_models, tmp_path, configs=2, **quiet), log=logs.append)
+    assert sum("finished earlier" in m for m in logs) == 1 and "config 0:" in next(m for m in logs if "earlier" in m)
+    logs.clear()
+    changed = EvalConfig(**{**tiny_config(tiny_models, tmp_path, configs=2, **quiet).__dict__, "metric_seed": 1})
+    run_evaluation(changed, log=logs.append)
+    assert not any("finished earlier" in m for m in logs)
+    with pytest.raises(ValueError, match="start"):
+        tiny_config(tiny_models, tmp_path, start=-1)

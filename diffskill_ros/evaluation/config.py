@@ -28,12 +28,14 @@ METHOD_NOTES = {
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """One evaluation run: a method on the first n configurations of a split.
+    """One evaluation run: a method on configurations ``start .. start + configs - 1`` of a split.
 
     Args:
         task: task name.
         method: one of :data:`METHODS`.
-        configs: number of configurations (indices 0..configs-1 of the split).
+        configs: number of configurations.
+        start: first configuration index (runs over disjoint ranges can share ``out``; each
+            finished episode is kept and reused by a later run with the same settings).
         split: configuration split ('test').
         seed: configuration generator seed (and the seed of random tool sequences).
         profile: simulator profile ('cpu'; 'tiny' for tests).
@@ -56,6 +58,7 @@ class EvalConfig:
     task: str = "LiftSpread"
     method: str = "diffskill"
     configs: int = 20
+    start: int = 0
     split: str = "test"
     seed: int = 0
     profile: str = "cpu"
@@ -78,8 +81,29 @@ class EvalConfig:
             raise ValueError(f"method must be one of {list(METHODS)}, got {self.method!r}")
         if self.configs < 1 or self.threads < 1 or self.ni_every < 1 or self.fps < 1:
             raise ValueError(f"need configs, threads, ni_every, fps >= 1; got {self}")
+        if self.start < 0:
+            raise ValueError(f"start must be >= 0, got {self.start}")
         if self.through_ros and self.method != "diffskill":
             raise ValueError("--through-ros runs the DiffSkill planner and policy nodes: method must be 'diffskill'")
+
+    def indices(self) -> range:
+        """Configuration indices this run covers."""
+        return range(self.start, self.start + self.configs)
+
+    def fingerprint(self) -> str:
+        """Hash of every setting that changes an episode's result (not which indices, nor outputs).
+
+        Includes the models' ``checkpoint.json`` so retrained models never reuse old episodes.
+        """
+        import dataclasses
+        import hashlib
+        import json
+        d = dataclasses.asdict(self)
+        for k in ("configs", "start", "out", "figure", "video", "fps", "models"):
+            d.pop(k)
+        ckpt = self.models_dir() / "checkpoint.json"
+        d["models_checkpoint"] = ckpt.read_text() if ckpt.exists() else None
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def models_dir(self) -> Path:
         """The models' run directory."""

@@ -61,22 +61,33 @@ def per_config_table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def write_run(out: Path, task: str, method: str, rows: list[dict[str, Any]], meta: dict[str, Any]) -> dict[str, Any]:
-    """Write ``<out>/<task>_<method>.{json,md}`` and merge into ``<out>/summary.json`` + ``table.md``."""
+    """Write ``<out>/<task>_<method>.{json,md}`` and merge into ``<out>/summary.json`` + ``table.md``.
+
+    Every file is replaced atomically, so a reader (or a kill) never sees half a table.
+    """
+    from diffskill_ros.data.trajectory import atomic_write_bytes
+
+    def put(name: str, text: str) -> None:
+        atomic_write_bytes(out / name, lambda f: f.write(text.encode()))
+
     out.mkdir(parents=True, exist_ok=True)
     agg = aggregate(rows)
     doc = {"task": task, "method": method, **agg, "meta": meta, "episodes": rows}
-    (out / f"{task}_{method}.json").write_text(json.dumps(doc, indent=1, default=_plain))
-    (out / f"{task}_{method}.md").write_text(
-        f"# {task} / {method}\n\n{_cell(agg)}\n\n{per_config_table(rows)}\n")
+    put(f"{task}_{method}.json", json.dumps(doc, indent=1, default=json_default))
+    put(f"{task}_{method}.md", f"# {task} / {method}\n\n{_cell(agg)}\n\n{per_config_table(rows)}\n")
     path = out / "summary.json"
-    summary = json.loads(path.read_text()) if path.exists() else {}
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, ValueError):
+        summary = {}
     summary.setdefault(task, {})[method] = agg
-    path.write_text(json.dumps(summary, indent=1, sort_keys=True))
-    (out / "table.md").write_text(render_tables(summary))
+    put("summary.json", json.dumps(summary, indent=1, sort_keys=True))
+    put("table.md", render_tables(summary))
     return doc
 
 
-def _plain(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for numpy scalars and arrays."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
