@@ -164,7 +164,9 @@ class PolicyNode(LifecycleNode):
     # ------------------------------------------------------------------ inputs
     def _on_obs(self, key: str, msg) -> None:
         self.obs.add(key, msg)
-        if self.config.mode == "lockstep":
+        if self.skills is None and self.start_requested:
+            self._maybe_start()  # a start that waited for the first complete observation
+        elif self.config.mode == "lockstep":
             self._pump()
 
     def plan_callback(self, msg: String) -> None:
@@ -196,7 +198,8 @@ class PolicyNode(LifecycleNode):
         self.start_requested = True
         started = self._maybe_start()
         response.success = True
-        response.message = f"{'executing' if started else 'waiting for the subgoal images of'} plan {self.plan['plan_id']}"
+        response.message = (f"executing plan {self.plan['plan_id']}" if started else
+                            f"plan {self.plan['plan_id']} starts once its subgoal images and a complete observation are in")
         return response
 
     def stop_callback(self, request, response):
@@ -214,6 +217,8 @@ class PolicyNode(LifecycleNode):
         H, stamp = len(self.plan["tool_ids"]), self.plan["stamp_ns"]
         got = [self.subgoals.get((i, k)) for i in range(1, H + 1) for k in ("color", "depth")]
         if any(g is None or g[0] != stamp for g in got):
+            return False
+        if self.obs.latest() is None:  # never act blind: wait for colour + depth + every tool pose
             return False
         m = self.models
         goals = [m.observation(got[2 * i][1], got[2 * i + 1][1])[None] for i in range(H)]
@@ -270,7 +275,11 @@ class PolicyNode(LifecycleNode):
             return
         a = cmd.action[self.slices[name]]
         if cmd.kind == "act" or not lockstep:
-            self._send(name, a)
+            try:
+                self._send(name, a)
+            except ma.AdapterError as exc:  # e.g. no orientation yet for a rolling tool: stop, don't crash
+                self._abort(f"cannot command {name}: {exc}", level="ERROR")
+                return
         if lockstep:
             self._call(self.step_client)
 
@@ -290,8 +299,12 @@ class PolicyNode(LifecycleNode):
                 p.wait_for_all_acked(Duration(seconds=5.0))
 
     def _stop_tools(self) -> None:
+        """A zero twist (and gap velocity) to every tool: needs no pose, so it works before any."""
+        header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self.config.world_frame)
         for name in self.tools:
-            self._send(name, np.zeros(self.tools[name].action.dim))
+            self.twist_pubs[name].publish(TwistStamped(header=header))
+            if name in self.gap_pubs:
+                self.gap_pubs[name].publish(Float64(data=0.0))
 
     def _call(self, client) -> None:
         if not client.service_is_ready() and not client.wait_for_service(timeout_sec=5.0):
