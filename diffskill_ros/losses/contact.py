@@ -23,9 +23,7 @@ import torch
 
 from diffskill_ros.config import TaskConfig, ToolSpec
 
-#: Collider kinds, the same integers as diffskill_ros.sim.sdf (BOX, CAPSULE, KNIFE).
-BOX, CAPSULE, KNIFE = 0, 1, 2
-KIND_IDS = {"box": BOX, "capsule": CAPSULE, "knife": KNIFE}
+from diffskill_ros.sim.geometry import BOX, CAPSULE, KNIFE, collider_parts  # noqa: F401 - BOX.. re-exported
 _EPS = 1e-20
 
 
@@ -104,14 +102,14 @@ def tool_colliders(tool: ToolSpec, pose: TorchPose) -> list[tuple[int, tuple[flo
 
     Gripper fingers sit at ``pos +- R(quat) (0, 0, gap / 2)`` (gap defaults to the spec's initial gap).
     """
-    size4 = tuple(float(s) for s in tool.size) + (0.0,) * (4 - len(tool.size))
-    if tool.shape == "gripper":
-        gap = pose.gap if pose.gap is not None else torch.tensor(tool.gap[0], dtype=pose.pos.dtype)
-        gap = torch.as_tensor(gap, dtype=pose.pos.dtype)
-        axis = quat_to_matrix(pose.quat)[..., :, 2]            # local z in world, (B?, 3)
-        off = 0.5 * gap.unsqueeze(-1) * axis
-        return [(BOX, size4, pose.pos + off, pose.quat), (BOX, size4, pose.pos - off, pose.quat)]
-    return [(KIND_IDS[tool.shape], size4, pose.pos, pose.quat)]
+    parts = collider_parts(tool)
+    if tool.shape != "gripper":
+        return [(c.kind, c.size, pose.pos, pose.quat) for c in parts]
+    gap = pose.gap if pose.gap is not None else torch.tensor(tool.gap[0], dtype=pose.pos.dtype)
+    gap = torch.as_tensor(gap, dtype=pose.pos.dtype)
+    axis = quat_to_matrix(pose.quat)[..., :, 2]            # local z in world, (B?, 3)
+    off = 0.5 * gap.unsqueeze(-1) * axis
+    return [(c.kind, c.size, pose.pos + c.finger * off, pose.quat) for c in parts]
 
 
 def start_pose(tool: ToolSpec, pos=None, dtype: torch.dtype = torch.float32) -> TorchPose:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from diffskill_ros.config import TaskConfig, ToolSpec
-from diffskill_ros.sim.sdf import BOX, KIND_IDS
+from diffskill_ros.sim.geometry import collider_parts
 
 UP = (0.0, 1.0, 0.0)
 
@@ -55,15 +55,8 @@ class Collider:
 
 def colliders_of(task: TaskConfig) -> list[Collider]:
     """Colliders of a task in a fixed order: actuated tools (gripper as two fingers), then static."""
-    out = []
-    for t in task.tools:
-        size = tuple(t.size) + (0.0,) * (4 - len(t.size))
-        if t.shape == "gripper":
-            for f, tag in ((-1, "a"), (1, "b")):
-                out.append(Collider(f"{t.name}_{tag}", t.name, BOX, size, t.friction, f))
-        else:
-            out.append(Collider(t.name, t.name, KIND_IDS[t.shape], size, t.friction))  # type: ignore[arg-type]
-    return out
+    return [Collider(t.name + c.suffix, t.name, c.kind, c.size, t.friction, c.finger)
+            for t in task.tools for c in collider_parts(t)]
 
 
 # ------------------------------------------------------------------------------ quaternions

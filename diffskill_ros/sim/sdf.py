@@ -18,8 +18,7 @@ import math
 import numpy as np
 import taichi as ti
 
-BOX, CAPSULE, KNIFE = 0, 1, 2
-KIND_IDS = {"box": BOX, "capsule": CAPSULE, "knife": KNIFE}
+from diffskill_ros.sim.geometry import BOX, CAPSULE, KIND_IDS, KNIFE  # noqa: F401 - re-exported
 
 
 @ti.func

@@ -190,16 +190,14 @@ def tool_colliders_numpy(tool: ToolSpec, pos=None, quat=None, gap: float | None 
 
     The gripper is two BOX fingers at ``pos +- R(quat) (0, 0, gap / 2)``; the others are one collider.
     """
-    from diffskill_ros.sim.sdf import BOX, KIND_IDS, quat_to_matrix
+    from diffskill_ros.sim.geometry import collider_parts
+    from diffskill_ros.sim.sdf import quat_to_matrix
 
     pos = np.asarray(tool.init_pos if pos is None else pos, np.float64)
     quat = np.asarray(tool.init_quat if quat is None else quat, np.float64)
-    size4 = tuple(tool.size) + (0.0,) * (4 - len(tool.size))
-    if tool.shape == "gripper":
-        g = tool.gap[0] if gap is None else gap
-        offset = quat_to_matrix(quat) @ np.array([0.0, 0.0, 0.5 * g])
-        return [(BOX, size4, pos + offset, quat), (BOX, size4, pos - offset, quat)]
-    return [(KIND_IDS[tool.shape], size4, pos, quat)]
+    half_gap = 0.5 * (tool.gap[0] if gap is None else gap) if tool.shape == "gripper" else 0.0
+    axis = quat_to_matrix(quat)[:, 2]
+    return [(c.kind, c.size, pos + c.finger * half_gap * axis, quat) for c in collider_parts(tool)]
 
 
 def validate_particles(task: TaskConfig, x: np.ndarray, profile: str | SimProfile = "cpu",
