@@ -37,6 +37,9 @@ def test_numpy_torch_and_sim_layouts_agree(task_name):
 
 def test_unknown_shape_is_a_clear_error():
     from dataclasses import replace
-    tool = replace(load_task("Lift").tools[0], shape="torus")
-    with pytest.raises(ValueError, match="shape.*torus"):
-        collider_parts(tool)
+    tool = load_task("Lift").tools[0]
+    with pytest.raises(ValueError, match="unknown shape 'torus'"):
+        replace(tool, shape="torus")  # the config refuses it ...
+    object.__setattr__(tool := replace(tool), "shape", "torus")
+    with pytest.raises(ValueError, match="unknown shape 'torus'"):
+        collider_parts(tool)  # ... and so does the layout, for a spec built around the config
