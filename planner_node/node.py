@@ -8,11 +8,9 @@ planning is :func:`diffskill_ros.planning.plan_with_models`; this node only adap
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import Image
@@ -136,18 +134,5 @@ class PlannerNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the node until Ctrl-C; returns the exit status (2 on invalid parameters or models)."""
-    rclpy.init(args=sys.argv if args is None else args)
-    node = None
-    try:
-        node = PlannerNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, TypeError, RuntimeError) as exc:
-        print(f"planner_node: {exc}", file=sys.stderr, flush=True)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    from ros_tools.spin import run_node
+    return run_node("planner_node", PlannerNode, args)

@@ -16,7 +16,6 @@ Inputs are only what a real robot has: colour + aligned depth images, tool poses
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -25,7 +24,6 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
@@ -343,25 +341,18 @@ class PolicyNode(LifecycleNode):
                                                   msg_cls=DiagnosticArray))
 
 
+def _make_policy_node() -> PolicyNode:
+    node = PolicyNode()
+    if node.config.autostart:
+        if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            node.destroy_node()
+            raise RuntimeError("configure failed (see the log)")
+        node.trigger_activate()
+    node.get_logger().info(f"policy_node ready: {node.config.task}, {node.config.mode}")
+    return node
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the node until Ctrl-C; returns the exit status (2 on invalid parameters or a failed configure)."""
-    rclpy.init(args=sys.argv if args is None else args)
-    node = None
-    try:
-        node = PolicyNode()
-        if node.config.autostart:
-            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                raise RuntimeError("configure failed (see the log)")
-            node.trigger_activate()
-        node.get_logger().info(f"policy_node ready: {node.config.task}, {node.config.mode}")
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, TypeError, RuntimeError) as exc:
-        print(f"policy_node: {exc}", file=sys.stderr, flush=True)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    from ros_tools.spin import run_node
+    return run_node("policy_node", _make_policy_node, args)

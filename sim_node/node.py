@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import collections
-import sys
 import time
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TwistStamped
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
@@ -196,18 +194,5 @@ class SimNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the node until Ctrl-C; returns the exit status (2 on invalid parameters)."""
-    rclpy.init(args=sys.argv if args is None else args)
-    node = None
-    try:
-        node = SimNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:
-        print(f"sim_node: {exc}", file=sys.stderr, flush=True)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    from ros_tools.spin import run_node
+    return run_node("sim_node", SimNode, args, errors=(ValueError,))
