@@ -130,3 +130,39 @@ def test_ray_matches_local_pool(tmp_path, monkeypatch):
     names = sorted(p.name for p in (tmp_path / "ray").glob("*.npz"))
     assert len(names) == 2
     _same_files(tmp_path / "ray", tmp_path / "local", names)
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(d.name))
+            except (FileNotFoundError, IndexError, ProcessLookupError):
+                pass
+    return out
+
+
+def test_workers_exit_when_the_parent_is_killed(tmp_path):
+    out = tmp_path / "ds"
+    cmd = _cmd(out, 8)
+    cmd[cmd.index("--workers") + 1] = "1"
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and len(list(out.glob("*.npz"))) < 1 and p.poll() is None:
+            time.sleep(0.2)
+        assert p.poll() is None, "generation finished before it could be killed"
+        workers = [c for c in _children(p.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+        assert workers, "no worker process found"
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        deadline = time.time() + 10
+        while time.time() < deadline and any(Path(f"/proc/{w}").exists() for w in workers):
+            time.sleep(0.1)
+        left = [w for w in workers if Path(f"/proc/{w}").exists()]
+        assert not left, f"workers {left} outlived their parent"
+    finally:
+        if p.poll() is None:
+            p.kill()

@@ -45,9 +45,24 @@ def plan_jobs(task: str, configs: int, skills: Sequence[str], out: str, profile:
             for i in range(start, start + configs) for s in skills]
 
 
+def _exit_with_parent(parent: int, period: float = 1.0) -> None:  # pragma: no cover - runs in workers
+    """Exit this worker soon after ``parent`` dies (a SIGKILL/SIGTERM of the parent alone would
+    leave it optimising for minutes; its demo is not lost work: files are written atomically and
+    a rerun redoes it)."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(3)
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _spawn_init(threads: int | None) -> None:  # pragma: no cover - runs in workers
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    _exit_with_parent(os.getppid())
     if threads:
         import torch
         torch.set_num_threads(threads)
