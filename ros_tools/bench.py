@@ -6,7 +6,9 @@ discovery), first in realtime mode, then in lockstep mode, and measures from a c
 - achieved publish rate of the colour stream in realtime mode (all topics on);
 - command-to-motion latency: wall time from the first TwistStamped of a command stream to the
   first ``/tools/spatula/pose`` that shows the tool moved (includes waiting for the next tick);
-- lockstep step round trip: ``/sim/step`` call to the new colour image (stamp advanced).
+- lockstep step round trip: ``/sim/step`` call to the new colour image (stamp advanced);
+- lockstep control step: what policy_node does per step: publish the TwistStamped, wait for its
+  acknowledgement (so the sim holds it before the step), call ``/sim/step``, get the new image.
 """
 
 from __future__ import annotations
@@ -178,6 +180,22 @@ def ros_benchmark(duration: float = 5.0, profile: str = "tiny", image_size: int 
                     t_img = next(t for t, s in stamps if s > last and t >= t_call)
                     rtt.append((t_img - t_call) * 1e3)
             result["lockstep_step_round_trip_ms"] = _stats(rtt)
+            from geometry_msgs.msg import TwistStamped
+            from rclpy.duration import Duration
+            twist = node.create_publisher(TwistStamped, "/tools/spatula/delta_twist_cmds", 10)
+            client.spin_until(lambda: twist.get_subscription_count() > 0, 10.0)
+            ctl, acks = [], []
+            for _ in range(steps):
+                last = stamps[-1][1]
+                t_call = time.monotonic()
+                twist.publish(TwistStamped())
+                twist.wait_for_all_acked(Duration(seconds=5.0))
+                acks.append((time.monotonic() - t_call) * 1e3)
+                fut = cli.call_async(Trigger.Request())
+                if client.spin_until(lambda: fut.done() and stamps[-1][1] > last, 10.0):
+                    ctl.append((next(t for t, s in stamps if s > last and t >= t_call) - t_call) * 1e3)
+            result["lockstep_control_step_ms"] = _stats(ctl)
+            result["command_ack_ms"] = _stats(acks)
         finally:
             _stop(sim)
     finally:
