@@ -35,7 +35,9 @@ class SimNode(Node):
         from diffskill_ros.sim.env import DoughEnv, SimulationDiverged
         from diffskill_ros.tasks.generators import make_configuration
         self._diverged, self._make_configuration = SimulationDiverged, make_configuration
-        self.task = load_task(cfg.task, {"camera": {"width": cfg.image_width, "height": cfg.image_height}})
+        from diffskill_ros.tasks import merge_overrides
+        self.task = load_task(cfg.task, merge_overrides(cfg.overrides(),
+                                               {"camera": {"width": cfg.image_width, "height": cfg.image_height}}))
         init_taichi()
         self.env = DoughEnv(self.task, cfg.profile)
         tools = [t.name for t in self.task.actuated_tools]
@@ -78,7 +80,10 @@ class SimNode(Node):
         conf = self._make_configuration(self.task, cfg.split, cfg.config_index, cfg.seed, profile=cfg.profile)
         self.env.reset(conf)
         if warm_up:  # compile the step and render kernels before anything is published
-            self.env.step(np.zeros(self.env.action_dim))
+            try:
+                self.env.step(np.zeros(self.env.action_dim))
+            except self._diverged as exc:  # compiled all the same; every step will reset the episode
+                self.get_logger().warn(f"this configuration diverges at rest: {exc}")
             self.env.render()
             self.env.reset(conf)
         self.commands.clear()

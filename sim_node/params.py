@@ -41,6 +41,9 @@ class SimNodeConfig:
             scale are rejected as bogus (smaller excess is clipped to [-1, 1]).
         publish_points: publish ``dough/points`` every step.
         diagnostics_period: seconds between /diagnostics messages (wall time).
+        task_overrides: YAML/JSON mapping overlaid on the task's config ('' = the task as
+            shipped); on the command line quote it as a string, since ``-p`` parses YAML:
+            ``-p 'task_overrides:="{physics: {material: {yield_stress: 400.0}}}"'``.
     """
 
     task: str = "LiftSpread"
@@ -59,6 +62,7 @@ class SimNodeConfig:
     max_command_ratio: float = 10.0
     publish_points: bool = True
     diagnostics_period: float = 1.0
+    task_overrides: str = ""
 
     def __post_init__(self) -> None:
         checks = [
@@ -79,6 +83,30 @@ class SimNodeConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        self.overrides()  # a bad mapping fails here, before the simulator is built
+
+    def overrides(self) -> dict:
+        """``task_overrides`` parsed and checked against the task config.
+
+        Raises:
+            ValueError: not a YAML mapping, or the overlaid task config is invalid.
+        """
+        if not self.task_overrides.strip():
+            return {}
+        import yaml
+
+        from diffskill_ros.tasks import load_task
+        try:
+            data = yaml.safe_load(self.task_overrides)
+        except yaml.YAMLError as exc:
+            raise ValueError(f"task_overrides is not YAML: {exc}") from exc
+        if not isinstance(data, dict):
+            raise ValueError(f"task_overrides must be a mapping, got {self.task_overrides!r}")
+        try:
+            load_task(self.task, data)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"task_overrides do not give a valid {self.task} config: {exc}") from exc
+        return data
 
     @property
     def period(self) -> float:
@@ -87,7 +115,7 @@ class SimNodeConfig:
 
 
 #: Fields fixed at start-up (they shape the simulator, the publishers or the timer).
-READ_ONLY = ("task", "profile", "mode", "control_rate", "image_width", "image_height")
+READ_ONLY = ("task", "profile", "mode", "control_rate", "image_width", "image_height", "task_overrides")
 
 
 def declare(node) -> SimNodeConfig:
@@ -100,10 +128,10 @@ def declare(node) -> SimNodeConfig:
 
     docs = _field_docs()
     for f in dataclasses.fields(SimNodeConfig):
-        # Float fields also take integers (``-p control_rate:=30``); from_node checks the type.
+        # Dynamically typed, so a wrong type (``-p control_rate:=fast``, a list for a string) is
+        # a clear ValueError from build() rather than rclpy's exception; floats take integers.
         node.declare_parameter(f.name, f.default, ParameterDescriptor(
-            description=docs.get(f.name, ""), read_only=f.name in READ_ONLY,
-            dynamic_typing=isinstance(f.default, float)))
+            description=docs.get(f.name, ""), read_only=f.name in READ_ONLY, dynamic_typing=True))
     config = from_node(node)
 
     def on_set(params):

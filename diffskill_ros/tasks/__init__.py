@@ -27,12 +27,13 @@ def load_task(name: str, overrides: Mapping[str, Any] | None = None) -> TaskConf
     text = resources.files("diffskill_ros.configs").joinpath(TASK_FILES[name]).read_text()
     data = yaml.safe_load(text)
     if overrides:
-        data = _merge(data, overrides)
+        data = merge_overrides(data, overrides)
     return from_dict(TaskConfig, data)
 
 
-def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+def merge_overrides(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``over`` overlaid: nested mappings merge key by key, anything else replaces."""
     out = dict(base)
     for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+        out[k] = merge_overrides(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
     return out

@@ -15,7 +15,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
 from std_srvs.srv import Trigger
 
 import msgs_adapters as ma
-from ros_helpers import SIM_READY, SIM_START_TIMEOUT, Proc, python_cmd, sim_cmd
+from ros_helpers import SIM_READY, SIM_START_TIMEOUT, Probe, Proc, python_cmd, sim_cmd
 
 COLOR = "/camera/camera/color/image_raw"
 DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
@@ -176,9 +176,41 @@ def test_fuzzing_commands_leaves_the_node_alive_and_publishing(sim, module_probe
 
 
 def test_invalid_parameters_are_refused(ros_domain):
-    bad = ("mode:=bogus", "control_rate:=fast", "task:=NoSuchTask")
+    bad = ("mode:=bogus", "control_rate:=fast", "task:=NoSuchTask", "task_overrides:=[1, 2]",
+           'task_overrides:="{physics: {material: {youngs_modulus: soft}}}"')
     procs = [subprocess.Popen(sim_cmd(b), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for b in bad]
     for b, p in zip(bad, procs):
         out, err = p.communicate(timeout=90)
         assert p.returncode == 2, (b, out, err)
         assert "sim_node:" in err
+
+
+def test_divergence_resets_the_episode_and_keeps_publishing(ros_domain, tmp_path):
+    """A stiff material (E = 1e7 Pa at the tiny profile's time step) blows up on the first step:
+    the node logs it, answers the step with the reset, counts it on /diagnostics, republishes the
+    initial observation and carries on."""
+    sim = Proc(sim_cmd("mode:=lockstep", "diagnostics_period:=0.2",
+                       'task_overrides:="{physics: {material: {youngs_modulus: 10000000.0}}}"'), tmp_path / "sim.log")
+    probe = Probe()
+    try:
+        sim.wait_for_output(SIM_READY, SIM_START_TIMEOUT)
+        images = probe.collect(Image, COLOR, "default")
+        diags = probe.collect(DiagnosticArray, "/diagnostics", "default")
+        for n in (1, 2):
+            r = probe.call(Trigger, "sim/step")
+            assert not r.success and "diverged" in r.message, r.message
+            probe.spin_until(lambda: any(_diag_value(d, "divergence_resets") == str(n) for d in diags), 10.0,
+                             f"divergence_resets {n}")
+        probe.spin_until(lambda: images, 10.0, "the reset observation")
+        assert ma.image_to_numpy(images[-1], "rgb8").shape[2] == 3
+        assert "diverged at step 1" in sim.text() and sim.popen.poll() is None
+    finally:
+        probe.close()
+        sim.stop()
+
+
+def _diag_value(arr, key: str):
+    for st in arr.status:
+        if st.name == "sim_node: simulation":
+            return {kv.key: kv.value for kv in st.values}.get(key)
+    return None
