@@ -26,6 +26,7 @@ import taichi as ti
 from diffskill_ros.config import PhysicsConfig, Resolution
 from diffskill_ros.sim.backend import init_taichi, real_dtype
 from diffskill_ros.sim.sdf import BOX, KNIFE, quat_rotate, quat_rotate_inv, sdf_normal_static
+from diffskill_ros.sim.svd3 import svd3
 
 
 class SimulationDiverged(RuntimeError):
@@ -59,11 +60,16 @@ class MPMSolver:
         colliders: static parameters of each collider, in pose-array order.
         capacity: particle capacity; ``load`` of more particles raises ValueError.
         serial: run every loop on one thread (no dispatch overhead); False for large scenes/GPUs.
+        svd: 'jacobi' (default: warm-started Jacobi, ``sim/svd3.py``) or 'taichi' (``ti.svd``, the
+            reference; the same decomposition up to rounding, ~2x slower).
     """
 
     def __init__(self, res: Resolution, physics: PhysicsConfig, colliders: list[ColliderParams], capacity: int,
-                 serial: bool = True):
+                 serial: bool = True, svd: str = "jacobi"):
         init_taichi()
+        if svd not in ("jacobi", "taichi"):
+            raise ValueError(f"svd must be 'jacobi' or 'taichi', got {svd!r}")
+        self._svd = svd
         self.res, self.physics, self.capacity = res, physics, int(capacity)
         self.S = res.substeps
         #: Frame that holds the env's persistent state; frames 0..S are the substep tape that
@@ -241,10 +247,21 @@ class MPMSolver:
 
     @ti.func
     def _svd_at(self, s, p):
-        U, S, V = ti.svd(self.F_tmp[s, p], self.real)
-        self.U[s, p] = U
-        self.V[s, p] = V
-        self.sig[s, p] = ti.Vector([S[0, 0], S[1, 1], S[2, 2]])
+        if ti.static(self._svd == "taichi"):
+            U, S, V = ti.svd(self.F_tmp[s, p], self.real)
+            self.U[s, p] = U
+            self.V[s, p] = V
+            self.sig[s, p] = ti.Vector([S[0, 0], S[1, 1], S[2, 2]])
+        else:
+            # Warm start from the previous substep's V; substep 0 starts cold so that a step's
+            # result depends only on its input state (forward and backward recompute agree).
+            V0 = ti.Matrix.identity(self.real, 3)
+            if s > 0:
+                V0 = self.V[s - 1, p]
+            U, sig, V = svd3(self.F_tmp[s, p], V0, self.real)
+            self.U[s, p] = U
+            self.V[s, p] = V
+            self.sig[s, p] = sig
 
     @ti.kernel
     def svd(self, s: ti.i32, n: ti.i32):
