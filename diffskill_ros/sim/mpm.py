@@ -8,10 +8,11 @@ memory O(T), not O(T x S).
 Per substep (forward):  F_tmp -> SVD -> plasticity + stress -> P2G -> grid update (gravity,
 tool contact, floor, walls) -> G2P + advection.
 
-Gradients: Taichi autodiff for the pointwise kernels (F_tmp, plasticity/stress, grid update);
-hand-written adjoints for the 27-node stencils (P2G, G2P) and the SVD. Unrolled stencils under
+Gradients: Taichi autodiff for the grid update; hand-written adjoints for the 27-node stencils
+(P2G, G2P) and the per-particle phases (F_tmp, SVD, plasticity/stress). Unrolled stencils under
 Taichi autodiff take minutes to compile, and runtime-loop stencils give wrong gradients in
-Taichi 1.7.4; our adjoints are gathers (no atomics) except G2P's grid scatter.
+Taichi 1.7.4; our adjoints are gathers (no atomics) except G2P's grid scatter. The backward runs
+two kernels per substep (see :meth:`MPMSolver.run_grad`).
 
 Units: metres, seconds, simulator frame (y up). ``p_mass = density * p_vol``.
 """
@@ -552,101 +553,162 @@ class MPMSolver:
 
     # ------------------------------------------------------------------ adjoints
 
+    @ti.func
+    def _g2p_grad_at(self, s, p):
+        xs = self.x[s, p]
+        base, fx = self._stencil(xs)
+        w, dw = _bspline(fx)
+        # Re-evaluate the advection clamp: clamped axes pass no gradient.
+        gx1 = self.x.grad[s + 1, p]
+        new_v = self.v[s + 1, p]
+        xn = xs + self._dt * new_v
+        for d in ti.static(range(3)):
+            if xn[d] < self._lo_clamp[d] or xn[d] > self._hi_clamp[d]:
+                gx1[d] = 0.0
+        gv = self.v.grad[s + 1, p] + self._dt * gx1
+        gC = self.C.grad[s + 1, p]
+        gfx = ti.Vector([0.0, 0.0, 0.0])
+        for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
+            off = ti.Vector([i, j, k])
+            dpos = ti.cast(off, self.real) - fx
+            g_v = self.grid_v[s, base + off]
+            weight = w[i][0] * w[j][1] * w[k][2]
+            grad_w = ti.Vector([dw[i][0] * w[j][1] * w[k][2], w[i][0] * dw[j][1] * w[k][2],
+                                w[i][0] * w[j][1] * dw[k][2]])
+            cdot = gC @ dpos
+            self.grid_v.grad[s, base + off] += weight * (gv + 4.0 * self._inv_dx * cdot)
+            gfx += (gv.dot(g_v) + 4.0 * self._inv_dx * g_v.dot(cdot)) * grad_w
+            gfx -= (4.0 * self._inv_dx * weight) * (gC.transpose() @ g_v)
+        self.x.grad[s, p] += gx1 + self._inv_dx * gfx
+
     @ti.kernel
     def g2p_grad(self, s: ti.i32, n: ti.i32):
         """Adjoint of g2p: x/v/C grads of frame s+1 -> grid_v.grad[s] (scatter) and x.grad[s]."""
         ti.loop_config(serialize=self._serial)
         for p in range(n):
-            xs = self.x[s, p]
-            base, fx = self._stencil(xs)
-            w, dw = _bspline(fx)
-            # Re-evaluate the advection clamp: clamped axes pass no gradient.
-            gx1 = self.x.grad[s + 1, p]
-            new_v = self.v[s + 1, p]
-            xn = xs + self._dt * new_v
-            for d in ti.static(range(3)):
-                if xn[d] < self._lo_clamp[d] or xn[d] > self._hi_clamp[d]:
-                    gx1[d] = 0.0
-            gv = self.v.grad[s + 1, p] + self._dt * gx1
-            gC = self.C.grad[s + 1, p]
-            gfx = ti.Vector([0.0, 0.0, 0.0])
-            for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
-                off = ti.Vector([i, j, k])
-                dpos = ti.cast(off, self.real) - fx
-                g_v = self.grid_v[s, base + off]
-                weight = w[i][0] * w[j][1] * w[k][2]
-                grad_w = ti.Vector([dw[i][0] * w[j][1] * w[k][2], w[i][0] * dw[j][1] * w[k][2],
-                                    w[i][0] * w[j][1] * dw[k][2]])
-                cdot = gC @ dpos
-                self.grid_v.grad[s, base + off] += weight * (gv + 4.0 * self._inv_dx * cdot)
-                gfx += (gv.dot(g_v) + 4.0 * self._inv_dx * g_v.dot(cdot)) * grad_w
-                gfx -= (4.0 * self._inv_dx * weight) * (gC.transpose() @ g_v)
-            self.x.grad[s, p] += gx1 + self._inv_dx * gfx
+            self._g2p_grad_at(s, p)
 
-    @ti.kernel
-    def p2g_grad(self, s: ti.i32, n: ti.i32):
+    @ti.func
+    def _p2g_grad_at(self, s, p):
         """Adjoint of p2g: grid grads of substep s -> v.grad[s], affine.grad[s], x.grad[s] (gathers)."""
-        ti.loop_config(serialize=self._serial)
-        for p in range(n):
-            base, fx = self._stencil(self.x[s, p])
-            w, dw = _bspline(fx)
-            # Runtime stencil loop (this is a hand-written adjoint, not Taichi autodiff, so runtime
-            # loops are safe): it compiles in ~2 s instead of ~14 s unrolled and runs faster here
-            # (a gather). G2P's adjoint stays unrolled: its atomic scatter is slower as a loop.
-            W = ti.Matrix.rows([w[0], w[1], w[2]])
-            dW = ti.Matrix.rows([dw[0], dw[1], dw[2]])
-            mv = self._p_mass * self.v[s, p]
-            A = self.affine[s, p]
-            gv = ti.Vector([0.0, 0.0, 0.0])
-            gA = ti.Matrix.zero(self.real, 3, 3)
-            gfx = ti.Vector([0.0, 0.0, 0.0])
-            for i, j, k in ti.ndrange(3, 3, 3):
-                off = ti.Vector([i, j, k])
-                dpos = (ti.cast(off, self.real) - fx) * self._dx
-                weight = W[i, 0] * W[j, 1] * W[k, 2]
-                grad_w = ti.Vector([dW[i, 0] * W[j, 1] * W[k, 2], W[i, 0] * dW[j, 1] * W[k, 2],
-                                    W[i, 0] * W[j, 1] * dW[k, 2]])
-                gmv = self.grid_mv.grad[s, base + off]
-                gm = self.grid_m.grad[s, base + off]
-                gv += (weight * self._p_mass) * gmv
-                gA += weight * gmv.outer_product(dpos)
-                gfx += (gmv.dot(mv + A @ dpos) + gm * self._p_mass) * grad_w
-                gfx -= (weight * self._dx) * (A.transpose() @ gmv)
-            self.v.grad[s, p] += gv
-            self.affine.grad[s, p] += gA
-            self.x.grad[s, p] += self._inv_dx * gfx
+        base, fx = self._stencil(self.x[s, p])
+        w, dw = _bspline(fx)
+        # Runtime stencil loop (this is a hand-written adjoint, not Taichi autodiff, so runtime
+        # loops are safe): it compiles in ~2 s instead of ~14 s unrolled and runs faster here
+        # (a gather). G2P's adjoint stays unrolled: its atomic scatter is slower as a loop.
+        W = ti.Matrix.rows([w[0], w[1], w[2]])
+        dW = ti.Matrix.rows([dw[0], dw[1], dw[2]])
+        mv = self._p_mass * self.v[s, p]
+        A = self.affine[s, p]
+        gv = ti.Vector([0.0, 0.0, 0.0])
+        gA = ti.Matrix.zero(self.real, 3, 3)
+        gfx = ti.Vector([0.0, 0.0, 0.0])
+        for i, j, k in ti.ndrange(3, 3, 3):
+            off = ti.Vector([i, j, k])
+            dpos = (ti.cast(off, self.real) - fx) * self._dx
+            weight = W[i, 0] * W[j, 1] * W[k, 2]
+            grad_w = ti.Vector([dW[i, 0] * W[j, 1] * W[k, 2], W[i, 0] * dW[j, 1] * W[k, 2],
+                                W[i, 0] * W[j, 1] * dW[k, 2]])
+            gmv = self.grid_mv.grad[s, base + off]
+            gm = self.grid_m.grad[s, base + off]
+            gv += (weight * self._p_mass) * gmv
+            gA += weight * gmv.outer_product(dpos)
+            gfx += (gmv.dot(mv + A @ dpos) + gm * self._p_mass) * grad_w
+            gfx -= (weight * self._dx) * (A.transpose() @ gmv)
+        self.v.grad[s, p] += gv
+        self.affine.grad[s, p] += gA
+        self.x.grad[s, p] += self._inv_dx * gfx
 
-    @ti.kernel
-    def svd_grad(self, s: ti.i32, n: ti.i32):
+    @ti.func
+    def _svd_adjoint(self, U, sg, V, gU, gV, gs):
         """Adjoint of F = U diag(sig) V^T given U/sig/V grads, in the split form that is exact at F = I.
 
         gF = U (diag(g_sig) + M) V^T, with J = U^T gU, K = V^T gV, a = J - J^T, b = K - K^T and
         M_ij = 0.5 (a_ij + b_ij) / (s_j - s_i) + 0.5 (a_ij - b_ij) / (s_i + s_j) for i != j
         (gaps clamped to |s_j - s_i| >= 1e-6).
         """
+        J = U.transpose() @ gU
+        K = V.transpose() @ gV
+        a = J - J.transpose()
+        b = K - K.transpose()
+        M = ti.Matrix.zero(self.real, 3, 3)
+        for i, j in ti.static(ti.ndrange(3, 3)):
+            if ti.static(i == j):
+                M[i, j] = gs[i]
+            else:
+                gap = sg[j] - sg[i]
+                if ti.abs(gap) < 1e-6:
+                    gap = 1e-6 if gap >= 0 else -1e-6
+                tot = sg[i] + sg[j]
+                if ti.abs(tot) < 1e-6:
+                    tot = 1e-6
+                M[i, j] = 0.5 * (a[i, j] + b[i, j]) / gap + 0.5 * (a[i, j] - b[i, j]) / tot
+        return U @ M @ V.transpose()
+
+    @ti.func
+    def _pointwise_grad_at(self, s, p):
+        """Adjoint of F_tmp, SVD, return mapping and stress of substep s for particle p.
+
+        affine.grad[s] and F.grad[s+1] -> C.grad[s], F.grad[s] (+=). Hand-written like the stencil
+        adjoints so that one kernel per substep holds all particle adjoints (each Taichi launch
+        costs ~25 us of Python here, several times the work of a pointwise loop). Recomputes the
+        forward of :meth:`_plasticity_stress_at` from the tape (U, sig, V).
+        """
+        U = self.U[s, p]
+        V = self.V[s, p]
+        sig = self.sig[s, p]
+        m = ti.max(sig, self._min_sig)
+        eps = ti.log(m)
+        eh = eps - (eps[0] + eps[1] + eps[2]) / 3.0
+        nrm = eh.norm(1e-20)
+        dgamma = nrm - self._yield / (2.0 * self._mu)
+        k = ti.max(dgamma, 0.0) / nrm
+        sn = ti.exp(eps - k * eh)
+        D = ti.Matrix([[sn[0], 0.0, 0.0], [0.0, sn[1], 0.0], [0.0, 0.0, sn[2]]])
+        Vt = V.transpose()
+        F_new = U @ D @ Vt
+        R = U @ Vt
+        J = sn[0] * sn[1] * sn[2]
+        # affine = c_tau tau + p_mass C, tau = 2 mu (F_new - R) F_new^T + lam J (J - 1) I.
+        gA = self.affine.grad[s, p]
+        g_tau = (-self._dt * self._p_vol * 4.0 * self._inv_dx * self._inv_dx) * gA
+        gF_new = self.F.grad[s + 1, p] + (2.0 * self._mu) * (g_tau @ F_new + g_tau.transpose() @ (F_new - R))
+        gR = (-2.0 * self._mu) * (g_tau @ F_new)
+        gJ = self._lam * (2.0 * J - 1.0) * g_tau.trace()
+        W = U.transpose() @ gF_new @ V
+        gU = gF_new @ V @ D + gR @ V
+        gV = gF_new.transpose() @ U @ D + gR.transpose() @ U
+        g_sn = ti.Vector([W[0, 0] + gJ * sn[1] * sn[2], W[1, 1] + gJ * sn[0] * sn[2], W[2, 2] + gJ * sn[0] * sn[1]])
+        # sn = exp(eps - k eh), k = max(nrm - tau_Y / (2 mu), 0) / nrm.
+        g_e = g_sn * sn
+        g_k = -eh.dot(g_e)
+        g_eh = -k * g_e
+        if dgamma > 0:
+            g_eh += (g_k * self._yield / (2.0 * self._mu) / (nrm * nrm * nrm)) * eh
+        g_eps = g_e + g_eh - (g_eh[0] + g_eh[1] + g_eh[2]) / 3.0
+        g_sig = ti.Vector([0.0, 0.0, 0.0])
+        for d in ti.static(range(3)):
+            if sig[d] > self._min_sig:
+                g_sig[d] = g_eps[d] / m[d]
+        gF_tmp = self._svd_adjoint(U, sig, V, gU, gV, g_sig)
+        # F_tmp = (I + dt C) F.
+        C = self.C[s, p]
+        self.C.grad[s, p] += self._p_mass * gA + self._dt * gF_tmp @ self.F[s, p].transpose()
+        self.F.grad[s, p] += (ti.Matrix.identity(self.real, 3) + self._dt * C).transpose() @ gF_tmp
+
+    @ti.kernel
+    def p2g_pointwise_grad(self, s: ti.i32, n: ti.i32):
+        """Adjoints of p2g and of the pointwise phases of substep s, then g2p of substep s-1.
+
+        Per particle the three only touch that particle's grads (plus g2p's grid scatter), and
+        frame s's x/v/C grads are complete once the first two have run, so one loop does all.
+        """
         ti.loop_config(serialize=self._serial)
         for p in range(n):
-            U = self.U[s, p]
-            V = self.V[s, p]
-            sg = self.sig[s, p]
-            J = U.transpose() @ self.U.grad[s, p]
-            K = V.transpose() @ self.V.grad[s, p]
-            a = J - J.transpose()
-            b = K - K.transpose()
-            gs = self.sig.grad[s, p]
-            M = ti.Matrix.zero(self.real, 3, 3)
-            for i, j in ti.static(ti.ndrange(3, 3)):
-                if ti.static(i == j):
-                    M[i, j] = gs[i]
-                else:
-                    gap = sg[j] - sg[i]
-                    if ti.abs(gap) < 1e-6:
-                        gap = 1e-6 if gap >= 0 else -1e-6
-                    tot = sg[i] + sg[j]
-                    if ti.abs(tot) < 1e-6:
-                        tot = 1e-6
-                    M[i, j] = 0.5 * (a[i, j] + b[i, j]) / gap + 0.5 * (a[i, j] - b[i, j]) / tot
-            self.F_tmp.grad[s, p] += U @ M @ V.transpose()
+            self._p2g_grad_at(s, p)
+            self._pointwise_grad_at(s, p)
+            if s > 0:
+                self._g2p_grad_at(s - 1, p)
 
     @ti.kernel
     def _zero_grads(self, n: ti.i32):
@@ -659,11 +721,7 @@ class MPMSolver:
             self.F.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
         ti.loop_config(serialize=self._serial)
         for s, p in ti.ndrange(self.S, n):
-            self.F_tmp.grad[s, p] = ti.Matrix.zero(self.real, 3, 3)
-            self.U.grad[s, p] = ti.Matrix.zero(self.real, 3, 3)
-            self.V.grad[s, p] = ti.Matrix.zero(self.real, 3, 3)
             self.affine.grad[s, p] = ti.Matrix.zero(self.real, 3, 3)
-            self.sig.grad[s, p] = ti.Vector([0.0, 0.0, 0.0])
         ti.loop_config(serialize=True)
         for s in range(self.S):
             lo = ti.max(self.box[s, 0] - 1, 0)
@@ -681,19 +739,17 @@ class MPMSolver:
         """Zero the gradients the backward pass accumulates into (after the forward recompute)."""
         self._zero_grads(self.n)
 
-    def substep_grad(self, s: int, box: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        """Backward of substep s (requires the forward tape of frames 0..S and grads of frame s+1)."""
-        n = self.n
-        self.g2p_grad(s, n)
-        self.grid_op.grad(s, *(box if box is not None else self.grid_box(s)))
-        self.p2g_grad(s, n)
-        self.plasticity_stress.grad(s, n)
-        self.svd_grad(s, n)
-        self.compute_F_tmp.grad(s, n)
+    def _grid_and_particle_grad(self, s: int, box) -> None:
+        self.grid_op.grad(s, box[0], box[1])
+        self.p2g_pointwise_grad(s, self.n)
 
     def run_grad(self) -> None:
-        """Backward of a whole action step: grads at frame S -> grads at frame 0 and collider poses."""
-        boxes = self.box.to_numpy()
-        for s in reversed(range(self.S)):
-            self.substep_grad(s, (boxes[s, 0], boxes[s, 1]))
+        """Backward of a whole action step: grads at frame S -> grads at frame 0 and collider poses.
 
+        Two launches per substep (grid update, then all particle adjoints; see
+        :meth:`p2g_pointwise_grad`) after g2p's adjoint of the last substep.
+        """
+        boxes = self.box.to_numpy()
+        self.g2p_grad(self.S - 1, self.n)
+        for s in reversed(range(self.S)):
+            self._grid_and_particle_grad(s, (boxes[s, 0], boxes[s, 1]))
