@@ -555,6 +555,7 @@ class MPMSolver:
 
     @ti.func
     def _g2p_grad_at(self, s, p):
+        """Adjoint of g2p: x/v/C grads of frame s+1 -> grid_v.grad[s] (scatter) and x.grad[s]."""
         xs = self.x[s, p]
         base, fx = self._stencil(xs)
         w, dw = _bspline(fx)
@@ -580,13 +581,6 @@ class MPMSolver:
             gfx += (gv.dot(g_v) + 4.0 * self._inv_dx * g_v.dot(cdot)) * grad_w
             gfx -= (4.0 * self._inv_dx * weight) * (gC.transpose() @ g_v)
         self.x.grad[s, p] += gx1 + self._inv_dx * gfx
-
-    @ti.kernel
-    def g2p_grad(self, s: ti.i32, n: ti.i32):
-        """Adjoint of g2p: x/v/C grads of frame s+1 -> grid_v.grad[s] (scatter) and x.grad[s]."""
-        ti.loop_config(serialize=self._serial)
-        for p in range(n):
-            self._g2p_grad_at(s, p)
 
     @ti.func
     def _p2g_grad_at(self, s, p):
@@ -697,16 +691,18 @@ class MPMSolver:
         self.F.grad[s, p] += (ti.Matrix.identity(self.real, 3) + self._dt * C).transpose() @ gF_tmp
 
     @ti.kernel
-    def p2g_pointwise_grad(self, s: ti.i32, n: ti.i32):
-        """Adjoints of p2g and of the pointwise phases of substep s, then g2p of substep s-1.
+    def particle_grad(self, s: ti.i32, n: ti.i32):
+        """Adjoints of p2g and of the pointwise phases of substep s (if s < S), then of g2p of s-1.
 
-        Per particle the three only touch that particle's grads (plus g2p's grid scatter), and
-        frame s's x/v/C grads are complete once the first two have run, so one loop does all.
+        Per particle these only touch that particle's grads (plus g2p's grid scatter), and frame
+        s's x/v/C grads are complete once the first two have run, so one loop does all. s = S runs
+        only g2p's adjoint of the last substep (one compiled copy of its unrolled stencil).
         """
         ti.loop_config(serialize=self._serial)
         for p in range(n):
-            self._p2g_grad_at(s, p)
-            self._pointwise_grad_at(s, p)
+            if s < self.S:
+                self._p2g_grad_at(s, p)
+                self._pointwise_grad_at(s, p)
             if s > 0:
                 self._g2p_grad_at(s - 1, p)
 
@@ -739,17 +735,15 @@ class MPMSolver:
         """Zero the gradients the backward pass accumulates into (after the forward recompute)."""
         self._zero_grads(self.n)
 
-    def _grid_and_particle_grad(self, s: int, box) -> None:
-        self.grid_op.grad(s, box[0], box[1])
-        self.p2g_pointwise_grad(s, self.n)
-
     def run_grad(self) -> None:
         """Backward of a whole action step: grads at frame S -> grads at frame 0 and collider poses.
 
-        Two launches per substep (grid update, then all particle adjoints; see
-        :meth:`p2g_pointwise_grad`) after g2p's adjoint of the last substep.
+        Two launches per substep: the grid update's adjoint, then all particle adjoints (see
+        :meth:`particle_grad`).
         """
         boxes = self.box.to_numpy()
-        self.g2p_grad(self.S - 1, self.n)
+        n = self.n
+        self.particle_grad(self.S, n)
         for s in reversed(range(self.S)):
-            self._grid_and_particle_grad(s, (boxes[s, 0], boxes[s, 1]))
+            self.grid_op.grad(s, boxes[s, 0], boxes[s, 1])
+            self.particle_grad(s, n)
