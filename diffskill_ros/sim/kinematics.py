@@ -21,6 +21,7 @@ the tool (box targets only, like the original).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,6 +99,16 @@ def quat_rotate_inv(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 # ------------------------------------------------------------------------------ tool motion
 
+@functools.lru_cache(maxsize=64)
+def _constants(tool: ToolSpec, dtype: torch.dtype, substeps: int) -> tuple[torch.Tensor, ...]:
+    """Per-(tool, dtype, S) constant tensors of :func:`tool_substep_poses`: built once, since
+    tensor construction was a third of a step's kinematics time (never written to)."""
+    return (torch.arange(substeps + 1, dtype=dtype).unsqueeze(-1) / substeps,  # frac (S+1, 1)
+            torch.tensor(tool.action.scale, dtype=dtype), torch.tensor(tool.pos_lower, dtype=dtype),
+            torch.tensor(tool.pos_upper, dtype=dtype), torch.tensor(UP, dtype=dtype),
+            torch.tensor([0.0, 0.0, 1.0], dtype=dtype))
+
+
 def tool_substep_poses(tool: ToolSpec, pos: torch.Tensor, quat: torch.Tensor, aux: torch.Tensor,
                        action: torch.Tensor, substeps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Poses of one tool at substeps 0..S of one action step.
@@ -114,11 +125,8 @@ def tool_substep_poses(tool: ToolSpec, pos: torch.Tensor, quat: torch.Tensor, au
         pos (S+1, 3), quat (S+1, 4), aux (S+1, 1).
     """
     dtype = pos.dtype
-    frac = torch.arange(substeps + 1, dtype=dtype).unsqueeze(-1) / substeps  # (S+1, 1)
-    scale = torch.tensor(tool.action.scale, dtype=dtype)
+    frac, scale, lo, hi, up, ez = _constants(tool, dtype, substeps)
     a = action * scale  # per-step displacement, world units
-    lo = torch.tensor(tool.pos_lower, dtype=dtype)
-    hi = torch.tensor(tool.pos_upper, dtype=dtype)
     if tool.motion in ("rigid", "gripper"):
         d = a[:3]
         p = torch.minimum(torch.maximum(pos + frac * d, lo), hi)
@@ -136,22 +144,26 @@ def tool_substep_poses(tool: ToolSpec, pos: torch.Tensor, quat: torch.Tensor, au
     if tool.motion == "rolling":
         spin, yaw, dy, slide = a[0], a[1], a[2], a[3]
         radius = tool.size[1]
-        up = torch.tensor(UP, dtype=dtype)
-        axis = quat_rotate(quat, torch.tensor([0.0, 0.0, 1.0], dtype=dtype))
+        axis = quat_rotate(quat, ez)
         d = torch.cross(axis, up, dim=-1)
         d = d / torch.sqrt((d * d).sum() + 1e-24)
         disp = (spin * radius + slide) * d + dy * up
         p = torch.minimum(torch.maximum(pos + frac * disp, lo), hi)
         q_yaw = quat_from_rotvec(frac * (-yaw) * up)
-        q_spin = quat_from_rotvec(frac * spin * torch.tensor([0.0, 0.0, 1.0], dtype=dtype))
+        q_spin = quat_from_rotvec(frac * spin * ez)
         q = quat_mul(quat_mul(q_yaw, quat.expand(substeps + 1, 4)), q_spin)
         return p, q, aux + frac * spin
     raise ValueError(f"tool {tool.name} with motion {tool.motion!r} takes no action")
 
 
+@functools.lru_cache(maxsize=4)
+def _unit_z(dtype: torch.dtype) -> torch.Tensor:
+    return torch.tensor([0.0, 0.0, 1.0], dtype=dtype)
+
+
 def finger_poses(pos: torch.Tensor, quat: torch.Tensor, gap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Centres (..., 2, 3) of the two gripper fingers at -+gap/2 along the local z axis."""
-    ez = quat_rotate(quat, torch.tensor([0.0, 0.0, 1.0], dtype=pos.dtype).expand_as(pos))
+    ez = quat_rotate(quat, _unit_z(pos.dtype).expand_as(pos))
     a = pos - 0.5 * gap * ez
     b = pos + 0.5 * gap * ez
     return torch.stack([a, b], -2), torch.stack([quat, quat], -2)
@@ -207,6 +219,9 @@ class ToolRig:
                 if task.tool(other).shape != "box" or task.tool(other).actuated:
                     raise ValueError(f"tool {t.name} may only collide with static boxes, not {other!r}")
             self._samples[t.name] = torch.tensor(box_sample_points(t.size), dtype=dtype)
+        self._boards = {t.name: [(o, (torch.tensor(task.tool(o).init_pos, dtype=dtype),
+                                      torch.tensor(task.tool(o).size, dtype=dtype))) for o in t.collides_with]
+                        for t in task.tools if t.name in self._samples}
 
     def initial_states(self, overrides: dict[str, np.ndarray] | None = None) -> dict[str, ToolTensors]:
         """Start state of every tool; ``overrides`` maps tool name -> start position (3,)."""
@@ -245,18 +260,18 @@ class ToolRig:
                                        for i in range(2)], 1)
                 else:
                     world = quat_rotate(q.unsqueeze(1), pts.unsqueeze(0)) + p.unsqueeze(1)
-                for other in t.collides_with:
-                    b = self.task.tool(other)
-                    shift = box_penetration_shift(world, torch.tensor(b.init_pos, dtype=self.dtype),
-                                                  torch.tensor(b.size, dtype=self.dtype))
+                for other, (b_pos, b_half) in self._boards[t.name]:
+                    shift = box_penetration_shift(world, b_pos, b_half)
                     p = p + shift
                     world = world + shift.unsqueeze(1)
             poses[t.name] = (p, q, x)
-        col_pos, col_quat = [], []
+        col_pos, col_quat, fingers = [], [], {}
         for c in self.colliders:
             p, q, x = poses[c.tool]
             if c.finger:
-                centres, quats = finger_poses(p, q, x)
+                if c.tool not in fingers:
+                    fingers[c.tool] = finger_poses(p, q, x)
+                centres, quats = fingers[c.tool]
                 i = 0 if c.finger < 0 else 1
                 col_pos.append(centres[:, i])
                 col_quat.append(quats[:, i])
