@@ -105,13 +105,11 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
     torch.set_num_threads(cfg.threads)
     task = load_task(cfg.task)
     models = None
-    if cfg.method != "trajopt_oracle":
-        parts = ("vae", "skills", "bc") if cfg.method == "bc" else ("vae", "skills")
-        if cfg.method not in ("sac", "td3"):
-            if not (cfg.models_dir() / "checkpoint.json").exists():
-                raise FileNotFoundError(f"no models in {cfg.models_dir()}: pass --models RUN_DIR or build the "
-                                        f"bundled ones with scripts/train_bundled.sh")
-            models = load_skill_models(cfg.models_dir(), parts=parts)
+    if cfg.model_parts():
+        if not (cfg.models_dir() / "checkpoint.json").exists():
+            raise FileNotFoundError(f"no models in {cfg.models_dir()}: pass --models RUN_DIR or build the "
+                                    f"bundled ones with scripts/train_bundled.sh")
+        models = load_skill_models(cfg.models_dir(), parts=cfg.model_parts())
     out = Path(cfg.out)
     media = out / f"{cfg.task}_{cfg.method}{'_ros' if cfg.through_ros else ''}"
     rows = []

@@ -112,3 +112,18 @@ def test_episodes_resume_and_ranges_merge(tiny_models, tmp_path):
     assert not any("finished earlier" in m for m in logs)
     with pytest.raises(ValueError, match="start"):
         tiny_config(tiny_models, tmp_path, start=-1)
+
+
+def test_fingerprint_follows_the_weights_a_method_loads(tiny_models, tmp_path):
+    import shutil
+    models = tmp_path / "models"
+    shutil.copytree(tiny_models, models)
+    ds, bc = tiny_config(models, tmp_path), tiny_config(models, tmp_path, "bc")
+    before = (ds.fingerprint(), bc.fingerprint())
+    ckpt = json.loads((models / "checkpoint.json").read_text())
+    ckpt["weights"]["bc"] = "0" * 64  # a retrained BC: diffskill episodes stay valid, BC's do not
+    (models / "checkpoint.json").write_text(json.dumps(ckpt))
+    assert ds.fingerprint() == before[0] and bc.fingerprint() != before[1]
+    ckpt["weights"]["skills"] = "1" * 64
+    (models / "checkpoint.json").write_text(json.dumps(ckpt))
+    assert ds.fingerprint() != before[0]

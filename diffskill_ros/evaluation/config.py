@@ -90,10 +90,18 @@ class EvalConfig:
         """Configuration indices this run covers."""
         return range(self.start, self.start + self.configs)
 
+    def model_parts(self) -> tuple[str, ...]:
+        """The bundle parts this method loads (none for the oracle; sac/td3 load their own run)."""
+        if self.method in ("trajopt_oracle", "sac", "td3"):
+            return ()
+        return ("vae", "skills", "bc") if self.method == "bc" else ("vae", "skills")
+
     def fingerprint(self) -> str:
         """Hash of every setting that changes an episode's result (not which indices, nor outputs).
 
-        Includes the models' ``checkpoint.json`` so retrained models never reuse old episodes.
+        Includes the models this method loads: ``checkpoint.json``'s config, normalisation and
+        the weight digests of :meth:`model_parts` (so retraining them invalidates old episodes,
+        adding another part such as BC to the bundle does not); sac/td3 hash their run's files.
         """
         import dataclasses
         import hashlib
@@ -101,8 +109,20 @@ class EvalConfig:
         d = dataclasses.asdict(self)
         for k in ("configs", "start", "out", "figure", "video", "fps", "models"):
             d.pop(k)
+        parts = self.model_parts()
         ckpt = self.models_dir() / "checkpoint.json"
-        d["models_checkpoint"] = ckpt.read_text() if ckpt.exists() else None
+        if parts and ckpt.exists():
+            try:
+                c = json.loads(ckpt.read_text())
+                d["models"] = {"config": {k: v for k, v in c.get("config", {}).items() if k != "bc" or "bc" in parts},
+                               "normalization": c.get("normalization"),
+                               "weights": {p: c.get("weights", {}).get(p) for p in parts}}
+            except ValueError:
+                d["models"] = ckpt.read_text()
+        elif self.method in ("sac", "td3"):
+            run = Path(self.rl_run or self.models_dir() / self.method)
+            d["models"] = sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in run.glob("*") if f.is_file()) \
+                if run.is_dir() else None
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def models_dir(self) -> Path:
