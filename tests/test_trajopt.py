@@ -37,6 +37,10 @@ def test_config_presets_and_validation():
     assert evaluated_steps(50, 1) == list(range(1, 51))
     assert evaluated_steps(50, 5)[-1] == 50 and len(evaluated_steps(50, 5)) == 10
     assert evaluated_steps(7, 3) == [1, 4, 7]
+    from diffskill_ros.planning import ExecutorConfig
+    assert ref.rest_steps == 0 and preset("fast", "Lift").rest_steps == ExecutorConfig().zero_steps
+    with pytest.raises(ValueError):
+        TrajOptConfig(rest_steps=-1)
 
 
 def test_skill_mask():
@@ -121,3 +125,22 @@ def test_optimize_actions_from_current_state(lift):
     r = optimize_actions(env, None, TrajOptConfig(iterations=0), horizon=3)
     assert r.iterations == 0 and len(r.losses) == 1 and r.best_iteration == 0
     assert not r.actions.any()
+
+
+def test_rest_steps_score_the_dough_where_it_comes_to_rest(lift):
+    """The metric of a result with rest steps is that of its actions followed by zero actions."""
+    from diffskill_ros.losses.metrics import ShapeMetric
+    task, env, conf = lift
+    env.reset(conf)
+    start = env.particle_state()
+    cfg = TrajOptConfig(iterations=2, lr=0.3, rest_steps=4, select="metric")
+    metric = ShapeMetric(task.loss)
+    metric.reset(start.x.numpy(), np.asarray(conf.goal_particles, np.float32), rng=cfg.seed)
+    r = optimize_actions(env, "spatula", cfg, horizon=6, metric=metric)
+    assert r.actions.shape == (6, task.action_dim)  # the rest steps are not part of the demo
+    env.reset(conf)
+    for a in r.actions:
+        env.step(a)
+    for _ in range(4):
+        env.step(np.zeros(task.action_dim))
+    assert math.isclose(metric.normalized_improvement(env.particles()), r.normalized_improvement, abs_tol=1e-4)

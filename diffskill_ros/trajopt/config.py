@@ -32,6 +32,11 @@ class TrajOptConfig:
         restarts: 'auto' (the reference's: CutRearrange configurations with index % 3 == 1 also try
             gripper x = -1 and +1 for the first 10 steps; the largest relative loss drop wins) or 'none'.
         settle_steps: zero-action steps the env runs before solving (reference 10).
+        rest_steps: zero-action steps appended to every rollout (not optimised, not part of the
+            returned actions): the shape and velocity terms and the metric then see where the dough
+            comes to rest. The executor follows every skill with ``ExecutorConfig.zero_steps`` (10)
+            zero steps, and demos optimised at step T alone threw the dough: LiftSpread spatula
+            demos left it moving at ~3 m/s, losing 0.13 NI in those 10 steps. Reference 0; fast 10.
         subsample: particles per point cloud in the Sinkhorn shape term (reference 500), redrawn
             every iteration (the same indices at every step; the goal is subsampled independently).
         step_stride: evaluate the shape term every ``step_stride``-th step (always incl. the last),
@@ -52,6 +57,7 @@ class TrajOptConfig:
     init: str = "zeros"
     restarts: str = "auto"
     settle_steps: int = 10
+    rest_steps: int = 0
     subsample: int = 500
     step_stride: int = 1
     select: str = "loss"
@@ -70,8 +76,8 @@ class TrajOptConfig:
             raise ValueError(f"restarts must be 'auto' or 'none', got {self.restarts!r}")
         if self.select not in ("loss", "metric"):
             raise ValueError(f"select must be 'loss' or 'metric', got {self.select!r}")
-        if self.subsample < 1 or self.step_stride < 1 or self.settle_steps < 0:
-            raise ValueError("subsample and step_stride must be >= 1, settle_steps >= 0")
+        if self.subsample < 1 or self.step_stride < 1 or self.settle_steps < 0 or self.rest_steps < 0:
+            raise ValueError("subsample and step_stride must be >= 1, settle_steps and rest_steps >= 0")
 
     def replace(self, **kw) -> "TrajOptConfig":
         """A copy with some fields changed."""
@@ -91,13 +97,15 @@ class TrajOptConfig:
         name = task if isinstance(task, str) else task.name
         lr = 0.05 if name == "CutRearrange" else 0.1
         base = dict(iterations=FAST_ITERATIONS, lr=lr, lr_final=lr / 10.0, schedule="cosine",
-                    subsample=FAST_SUBSAMPLE, step_stride=FAST_STRIDE)
+                    subsample=FAST_SUBSAMPLE, step_stride=FAST_STRIDE, rest_steps=FAST_REST_STEPS)
         base.update(kw)
         return cls(**base)
 
 
 #: Measured fast preset (diffskill_ros/trajopt/MEASUREMENTS.md): iterations, shape-term subsample, step stride.
 FAST_ITERATIONS = 30
+#: = ExecutorConfig.zero_steps: a demo is scored where the executor next looks at the dough.
+FAST_REST_STEPS = 10
 FAST_SUBSAMPLE = 200
 FAST_STRIDE = 5
 

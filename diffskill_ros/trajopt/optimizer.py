@@ -146,6 +146,7 @@ def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarra
     mask = torch.from_numpy(mask_np).to(torch.float64)
     a0 = np.zeros((T, task.action_dim), np.float32) if init is None else np.asarray(init, np.float32)
     a = torch.tensor(a0, dtype=torch.float64).clamp(-1, 1).mul(mask).requires_grad_(True)
+    rest = torch.zeros((cfg.rest_steps, task.action_dim), dtype=torch.float64)  # see TrajOptConfig.rest_steps
     opt = torch.optim.Adam([a], lr=cfg.lr, betas=cfg.betas)
     K = cfg.iterations
     tm = dict(forward=0.0, backward=0.0, loss=0.0, metric=0.0, total=0.0)
@@ -165,7 +166,7 @@ def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarra
                 g["lr"] = lr * lr_scale
             t0 = time.perf_counter()
             try:
-                states, tools = env.rollout(a, state=start)
+                states, tools = env.rollout(torch.cat([a, rest]) if cfg.rest_steps else a, state=start)
             except SimulationDiverged:
                 # Back off: return to the best iterate with half the step size.
                 lr_scale *= 0.5
