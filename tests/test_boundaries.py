@@ -43,3 +43,13 @@ def test_node_packages_do_not_import_each_other(node):
     others = set(NODES) - {node}
     bad = [(f, m) for f, m in imports(node) if m in others]
     assert not bad, f"{node} imports another node package: {bad}"
+
+
+@pytest.mark.parametrize("node", ["planner_node", "policy_node"])
+def test_planning_and_policy_use_only_what_a_robot_has(node):
+    """No simulator-only topic (ground-truth particles, sim clock internals) in the robot-side nodes,
+    so they run unchanged against a real RGB-D camera and arm."""
+    sim_only = ("dough/points", "PointCloud2", "diffskill_ros.sim")
+    bad = [(str(p.relative_to(ROOT)), s) for p in sorted((ROOT / node).rglob("*.py"))
+           for s in sim_only if s in p.read_text()]
+    assert not bad, f"{node} uses simulator-only inputs: {bad}"
