@@ -12,6 +12,9 @@ sequence is :class:`diffskill_ros.planning.SkillExecutor`'s, exactly as in proce
   deterministic.
 
 Inputs are only what a real robot has: colour + aligned depth images, tool poses, plan topics.
+Execution starts only once a complete observation (colour, depth and every tool pose with one
+stamp) is in; a command that cannot be formed stops the execution with an ERROR diagnostic
+instead of killing the node, and a stop (zero twist to every tool) never needs a pose.
 """
 
 from __future__ import annotations
