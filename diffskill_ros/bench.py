@@ -2,9 +2,9 @@
 
 Each capability has one benchmark that prints its figures (and one JSON line with ``--json``):
 
-- ``sim``: forward ms per action step, ns per particle-substep forward and backward, render ms per
-  frame, forward+backward seconds of a 50-step horizon, peak memory, kernel compile times (cold in a
-  fresh cache, and cached), per task at the CPU profile.
+- ``sim``: forward ms per action step, ns per particle-substep forward (env.step, and the MPM
+  kernel alone) and backward, render ms per frame, forward+backward seconds of a 50-step horizon,
+  peak memory, kernel compile times (cold in a fresh cache, and cached), per task at the CPU profile.
 - ``render``, ``trajopt``, ``train``, ``gym``, ``ros``, ``planner``, ``policy``: delegate to the
   owning package's bench function (each reports its own figures).
 """
@@ -86,6 +86,16 @@ def bench_sim(task_name: str = "LiftSpread", profile: str = "cpu", steps: int = 
     ti.sync()
     fwd_step = (time.perf_counter() - t) / steps
     n, S = env.n_particles, env.res.substeps
+    # The MPM substeps alone (one fused kernel per action step from frame 0; the rest of
+    # env.step is tool kinematics in torch, collider upload, frame copies and the health check).
+    solver = env.solver
+    solver.run()
+    ti.sync()
+    t = time.perf_counter()
+    for _ in range(steps):
+        solver.run()
+    ti.sync()
+    kernel_step = (time.perf_counter() - t) / steps
 
     env.render()
     t = time.perf_counter()
@@ -111,6 +121,7 @@ def bench_sim(task_name: str = "LiftSpread", profile: str = "cpu", steps: int = 
         "grid": list(env.res.grid_shape), "dx": env.res.dx, "dt": env.res.dt,
         "forward_ms_per_step": fwd_step * 1e3,
         "forward_ns_per_particle_substep": fwd_step / (n * S) * 1e9,
+        "forward_kernel_ns_per_particle_substep": kernel_step / (n * S) * 1e9,
         "backward_ns_per_particle_substep": t_bwd / horizon / (n * S) * 1e9,
         "backward_over_forward": t_bwd / t_fwd,
         "horizon": horizon, "rollout_forward_s": t_fwd, "rollout_backward_s": t_bwd,
