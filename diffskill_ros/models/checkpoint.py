@@ -74,6 +74,7 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
         state = {k: v.detach().cpu().contiguous() for k, v in models.part_state(part).items()}
         tmp = d / f".{part_file(part)}.tmp"
         save_file(state, str(tmp), metadata={"format": CHECKPOINT_FORMAT, "part": part})
+        os.chmod(tmp, 0o644)  # safetensors writes 0600; bundles are shared (git, other users)
         os.replace(tmp, d / part_file(part))
         weights[part] = file_sha256(d / part_file(part))
     doc = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": to_dict(models.config),
