@@ -99,14 +99,18 @@ def quat_rotate_inv(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 # ------------------------------------------------------------------------------ tool motion
 
+@functools.lru_cache(maxsize=4)
+def _unit_z(dtype: torch.dtype) -> torch.Tensor:
+    return torch.tensor([0.0, 0.0, 1.0], dtype=dtype)
+
+
 @functools.lru_cache(maxsize=64)
 def _constants(tool: ToolSpec, dtype: torch.dtype, substeps: int) -> tuple[torch.Tensor, ...]:
     """Per-(tool, dtype, S) constant tensors of :func:`tool_substep_poses`: built once, since
     tensor construction was a third of a step's kinematics time (never written to)."""
     return (torch.arange(substeps + 1, dtype=dtype).unsqueeze(-1) / substeps,  # frac (S+1, 1)
             torch.tensor(tool.action.scale, dtype=dtype), torch.tensor(tool.pos_lower, dtype=dtype),
-            torch.tensor(tool.pos_upper, dtype=dtype), torch.tensor(UP, dtype=dtype),
-            torch.tensor([0.0, 0.0, 1.0], dtype=dtype))
+            torch.tensor(tool.pos_upper, dtype=dtype), torch.tensor(UP, dtype=dtype), _unit_z(dtype))
 
 
 def tool_substep_poses(tool: ToolSpec, pos: torch.Tensor, quat: torch.Tensor, aux: torch.Tensor,
@@ -154,11 +158,6 @@ def tool_substep_poses(tool: ToolSpec, pos: torch.Tensor, quat: torch.Tensor, au
         q = quat_mul(quat_mul(q_yaw, quat.expand(substeps + 1, 4)), q_spin)
         return p, q, aux + frac * spin
     raise ValueError(f"tool {tool.name} with motion {tool.motion!r} takes no action")
-
-
-@functools.lru_cache(maxsize=4)
-def _unit_z(dtype: torch.dtype) -> torch.Tensor:
-    return torch.tensor([0.0, 0.0, 1.0], dtype=dtype)
 
 
 def finger_poses(pos: torch.Tensor, quat: torch.Tensor, gap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -219,8 +218,9 @@ class ToolRig:
                 if task.tool(other).shape != "box" or task.tool(other).actuated:
                     raise ValueError(f"tool {t.name} may only collide with static boxes, not {other!r}")
             self._samples[t.name] = torch.tensor(box_sample_points(t.size), dtype=dtype)
-        self._boards = {t.name: [(o, (torch.tensor(task.tool(o).init_pos, dtype=dtype),
-                                      torch.tensor(task.tool(o).size, dtype=dtype))) for o in t.collides_with]
+        # (centre, half-extents) of the static boxes each sampled tool must stay out of
+        self._boards = {t.name: [(torch.tensor(task.tool(o).init_pos, dtype=dtype),
+                                  torch.tensor(task.tool(o).size, dtype=dtype)) for o in t.collides_with]
                         for t in task.tools if t.name in self._samples}
 
     def initial_states(self, overrides: dict[str, np.ndarray] | None = None) -> dict[str, ToolTensors]:
@@ -260,7 +260,7 @@ class ToolRig:
                                        for i in range(2)], 1)
                 else:
                     world = quat_rotate(q.unsqueeze(1), pts.unsqueeze(0)) + p.unsqueeze(1)
-                for other, (b_pos, b_half) in self._boards[t.name]:
+                for b_pos, b_half in self._boards[t.name]:
                     shift = box_penetration_shift(world, b_pos, b_half)
                     p = p + shift
                     world = world + shift.unsqueeze(1)
