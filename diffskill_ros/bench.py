@@ -86,14 +86,15 @@ def bench_sim(task_name: str = "LiftSpread", profile: str = "cpu", steps: int = 
     ti.sync()
     fwd_step = (time.perf_counter() - t) / steps
     n, S = env.n_particles, env.res.substeps
-    # The MPM substeps alone (one fused kernel per action step from frame 0; the rest of
-    # env.step is tool kinematics in torch, collider upload, frame copies and the health check).
+    # The MPM substeps alone (the fused kernel from frame 0 with fixed collider poses; the rest
+    # of env.step is tool kinematics, the frame copies and the health check).
     solver = env.solver
-    solver.run()
+    poses = env.rig.step(env._tools, np.zeros(env.action_dim))[:2]
+    solver.advance(*poses)
     ti.sync()
     t = time.perf_counter()
     for _ in range(steps):
-        solver.run()
+        solver.advance(*poses)
     ti.sync()
     kernel_step = (time.perf_counter() - t) / steps
 

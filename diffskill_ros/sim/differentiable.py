@@ -35,9 +35,7 @@ class MPMStep(torch.autograd.Function):
         n_owner, solver.n = solver.n, x.shape[0]
         try:
             solver.write_frame(0, _np(x), _np(v), _np(C), _np(F))
-            solver.set_collider_poses(_np(col_pos), _np(col_quat))
-            solver.run()
-            bad, vmax = solver.health(solver.S)
+            bad, _ = solver.advance(_np(col_pos), _np(col_quat))
             if bad:
                 raise SimulationDiverged(f"{bad} particles became non-finite in a differentiable step")
             out = solver.read_frame(solver.S)
@@ -54,8 +52,7 @@ class MPMStep(torch.autograd.Function):
         n_owner, solver.n = solver.n, x.shape[0]
         try:
             solver.write_frame(0, _np(x), _np(v), _np(C), _np(F))
-            solver.set_collider_poses(_np(col_pos), _np(col_quat))
-            solver.run()  # recompute the substep tape of this action step
+            solver.advance(_np(col_pos), _np(col_quat))  # recompute the substep tape of this action step
             solver.zero_grads()
             zeros = lambda g, like: torch.zeros_like(like) if g is None else g  # noqa: E731
             solver.write_grad(solver.S, _np(zeros(gx, x)), _np(zeros(gv, v)), _np(zeros(gC, C)), _np(zeros(gF, F)))

@@ -72,7 +72,7 @@ class DoughEnv:
         self._solver = _SOLVERS[key]
         self._stash: tuple | None = None  # this env's particle state while another env holds the solver
         self._tool_overrides: dict[str, np.ndarray] = {}
-        self._tools = self.rig.initial_states()
+        self._tools = self.rig.initial_states(numpy=True)  # numpy float64: the fast step path
         self._goal: np.ndarray | None = None
         self.configuration = None
         self.step_count = 0
@@ -131,7 +131,7 @@ class DoughEnv:
             raise ValueError(f"particles must be a finite (N, 3) array, got shape {x.shape}")
         self.solver.load(x, frame=self.solver.HOME)
         self._tool_overrides = dict(tool_overrides or {})
-        self._tools = self.rig.initial_states(self._tool_overrides)
+        self._tools = self.rig.initial_states(self._tool_overrides, numpy=True)
         self._goal = None if goal is None else np.asarray(goal, np.float32)
         self.step_count = 0
         self._metric = None
@@ -139,14 +139,14 @@ class DoughEnv:
 
     def reset_tools(self) -> None:
         """Teleport every tool back to its start pose (the episode's start, incl. overrides)."""
-        self._tools = self.rig.initial_states(self._tool_overrides)
+        self._tools = self.rig.initial_states(self._tool_overrides, numpy=True)
 
     def set_tool_state(self, name: str, state: ToolState) -> None:
         """Teleport one tool."""
         spec = self.task.tool(name)
         aux = state.gap if spec.motion == "gripper" else state.spin
-        self._tools[name] = (torch.tensor(state.pos, dtype=torch.float64),
-                             torch.tensor(state.quat, dtype=torch.float64), torch.tensor([aux], dtype=torch.float64))
+        self._tools[name] = (np.array(state.pos, np.float64), np.array(state.quat, np.float64),
+                             np.array([aux], np.float64))
 
     def step(self, action: np.ndarray) -> None:
         """Advance one action step (S substeps).
@@ -165,19 +165,15 @@ class DoughEnv:
         if not np.isfinite(a).all():
             raise ValueError(f"action contains NaN or inf: {a}")
         a = np.clip(a, -1.0, 1.0)
-        with torch.no_grad():
-            col_pos, col_quat, new_tools = self.rig.step(self._tools, torch.from_numpy(a))
+        col_pos, col_quat, new_tools = self.rig.step(self._tools, a)
         s = self.solver
-        s.set_collider_poses(col_pos.numpy(), col_quat.numpy())
-        s.copy_frame(s.HOME, 0, s.n)
-        s.run()
-        bad, vmax = s.health(s.S)
         limit = self.res.dx / self.res.dt  # one cell per substep: beyond it MPM is unstable
+        # HOME -> substeps -> HOME, the copy back only if healthy: a diverged step changes nothing.
+        bad, vmax = s.advance(col_pos, col_quat, src=s.HOME, dst=s.HOME, max_speed=limit)
         if bad or vmax > limit:
             raise SimulationDiverged(
                 f"simulation diverged at step {self.step_count + 1}: {bad} non-finite particles, "
                 f"max speed {vmax:.3g} m/s (limit {limit:.3g}); reset the episode")
-        s.copy_frame(s.S, s.HOME, s.n)
         self._tools = new_tools
         self.step_count += 1
 
@@ -195,7 +191,7 @@ class DoughEnv:
         """Every tool's current state."""
         out = {}
         for t in self.task.tools:
-            pos, quat, aux = (a.detach().numpy().copy() for a in self._tools[t.name])
+            pos, quat, aux = (np.array(a, np.float64) for a in self._tools[t.name])
             out[t.name] = ToolState(pos, quat, gap=float(aux[0]) if t.motion == "gripper" else 0.0,
                                     spin=float(aux[0]) if t.motion == "rolling" else 0.0)
         return out
@@ -206,9 +202,8 @@ class DoughEnv:
 
     def collider_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """Current collider poses: pos (K, 3), quat (K, 4)."""
-        with torch.no_grad():
-            pos, quat, _ = self.rig.step(self._tools, torch.zeros(self.action_dim, dtype=torch.float64))
-        return pos[0].numpy(), quat[0].numpy()
+        pos, quat, _ = self.rig.step(self._tools, np.zeros(self.action_dim))
+        return pos[0], quat[0]
 
     def get_state(self) -> SimState:
         """A full snapshot (numpy copies) of particles and tools."""
@@ -250,7 +245,9 @@ class DoughEnv:
             raise ValueError(f"actions must be (T, {self.action_dim}), got {tuple(actions.shape)}")
         if not torch.isfinite(actions).all():
             raise ValueError("actions contain NaN or inf")
-        tools = dict(self._tools if tools is None else tools)
+        if tools is None:
+            tools = {k: tuple(torch.from_numpy(np.array(a)) for a in v) for k, v in self._tools.items()}
+        tools = dict(tools)
         st = self.particle_state() if state is None else state
         states, tool_traj = [st], [tools]
         for t in range(actions.shape[0]):
@@ -299,7 +296,7 @@ class DoughEnv:
         if self._goal is None:
             raise RuntimeError("this episode has no goal")
         saved = self._tools
-        self._tools = self.rig.initial_states(self._tool_overrides)
+        self._tools = self.rig.initial_states(self._tool_overrides, numpy=True)
         try:
             views = self.collider_views()
         finally:

@@ -1,4 +1,4 @@
-"""Tool kinematics in torch: normalized actions -> collider poses at every substep (differentiable).
+"""Tool kinematics: normalized actions -> collider poses at every substep (numpy, or torch: differentiable).
 
 Each actuated tool has a state ``(pos (3,), quat (4,) wxyz, aux (1,))`` where ``aux`` is the
 finger gap (gripper, metres) or the accumulated spin angle (rolling pin, radians). One action
@@ -26,11 +26,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from array_api_compat import array_namespace
 
 from diffskill_ros.config import TaskConfig, ToolSpec
 from diffskill_ros.sim.geometry import collider_parts
 
 UP = (0.0, 1.0, 0.0)
+UNIT_Z = (0.0, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -61,61 +63,125 @@ def colliders_of(task: TaskConfig) -> list[Collider]:
 
 
 # ------------------------------------------------------------------------------ quaternions
+# Every function takes numpy arrays or torch tensors (the array API, via array_api_compat): the
+# differentiable rollout runs them on torch tensors, ``DoughEnv.step`` on numpy arrays, where the
+# same math costs ~5x less per call (torch's per-op overhead dominates at these sizes).
 
-def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+
+def _levi_civita() -> np.ndarray:
+    """(9, 3) E with cross(u, v) = (u outer v).reshape(9) @ E."""
+    e = np.zeros((3, 3, 3))
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        e[i, j, k], e[j, i, k] = 1.0, -1.0
+    return e.reshape(9, 3)
+
+
+def _hamilton() -> np.ndarray:
+    """(16, 4) H with quat_mul(a, b) = (a outer b).reshape(16) @ H."""
+    h = np.zeros((4, 4, 4))
+    for i in range(4):  # a_i b_j contributes sign * e_k, with e_0 the scalar part
+        for j in range(4):
+            if i == 0 or j == 0:
+                h[i, j, i + j] = 1.0
+            elif i == j:
+                h[i, j, 0] = -1.0
+            else:
+                k = 6 - i - j
+                h[i, j, k] = 1.0 if (i, j) in ((1, 2), (2, 3), (3, 1)) else -1.0
+    return h.reshape(16, 4)
+
+
+def _rotation() -> np.ndarray:
+    """(16, 9) Q with R(q).reshape(9) = (q outer q).reshape(16) @ Q for unit q (the homogeneous
+    quadratic form of the rotation matrix: R_00 = w^2 + x^2 - y^2 - z^2, R_01 = 2 (xy - wz), ...)."""
+    q = np.zeros((4, 4, 3, 3))
+    w, x, y, z = range(4)
+    for i, signs in enumerate(((1, 1, -1, -1), (1, -1, 1, -1), (1, -1, -1, 1))):
+        for k, sg in enumerate(signs):
+            q[k, k, i, i] = sg
+    for (i, j), a, b, c, d in (((0, 1), x, y, w, z), ((1, 2), y, z, w, x), ((0, 2), x, z, w, y)):
+        # R_ij = 2 (a b - c d), R_ji = 2 (a b + c d), except R_02 = 2 (xz + wy), R_20 = 2 (xz - wy)
+        sgn = -1.0 if (i, j) == (0, 2) else 1.0
+        for (k, m), v in (((a, b), 1.0), ((c, d), -sgn)):
+            q[k, m, i, j] += v
+            q[m, k, i, j] += v
+        for (k, m), v in (((a, b), 1.0), ((c, d), sgn)):
+            q[k, m, j, i] += v
+            q[m, k, j, i] += v
+    return q.reshape(16, 9)
+
+
+_BILINEAR = {"cross": _levi_civita(), "quat_mul": _hamilton(), "rotation": _rotation()}
+
+
+@functools.lru_cache(maxsize=16)
+def _bilinear_matrix(name: str, xp, dtype):
+    return xp.asarray(_BILINEAR[name], dtype=dtype)
+
+
+def _bilinear(name: str, a, b):
+    """A bilinear product of the last axes as one outer product and one matmul: two array calls
+    instead of a dozen slices and a stack (numpy's own ``cross`` costs ~20 us at these sizes)."""
+    xp = array_namespace(a, b)
+    outer = a[..., :, None] * b[..., None, :]  # (..., n, m), leading axes broadcast
+    return xp.reshape(outer, tuple(outer.shape[:-2]) + (-1,)) @ _bilinear_matrix(name, xp, a.dtype)
+
+
+def cross(u, v):
+    """Cross product of 3-vectors (..., 3)."""
+    return _bilinear("cross", u, v)
+
+
+def quat_mul(a, b):
     """Hamilton product of quaternions (..., 4) in (w, x, y, z) order."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], -1)
+    return _bilinear("quat_mul", a, b)
 
 
-def quat_from_rotvec(w: torch.Tensor) -> torch.Tensor:
+def quat_from_rotvec(w):
     """Quaternion (..., 4) of rotation vectors w (..., 3) (axis * angle, radians); smooth at 0."""
-    theta2 = (w * w).sum(-1, keepdim=True)
-    theta = torch.sqrt(theta2 + 1e-24)
+    xp = array_namespace(w)
+    theta2 = xp.sum(w * w, axis=-1, keepdims=True)
+    theta = xp.sqrt(theta2 + 1e-24)
     half = 0.5 * theta
     # sin(half)/theta with its Taylor series near zero, so gradients are finite at w = 0.
     small = theta2 < 1e-8
-    k = torch.where(small, 0.5 - theta2 / 48.0, torch.sin(half) / torch.where(small, torch.ones_like(theta), theta))
-    return torch.cat([torch.cos(half), w * k], -1)
+    k = xp.where(small, 0.5 - theta2 / 48.0, xp.sin(half) / xp.where(small, xp.ones_like(theta), theta))
+    return xp.concat([xp.cos(half), w * k], axis=-1)
 
 
-def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+def quat_rotate(q, v):
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
     u, w = q[..., 1:], q[..., :1]
-    t = 2.0 * torch.cross(u, v, dim=-1)
-    return v + w * t + torch.cross(u, t, dim=-1)
+    t = 2.0 * cross(u, v)
+    return v + w * t + cross(u, t)
 
 
-def quat_rotate_inv(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+def quat_to_matrix(q):
+    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4)."""
+    xp = array_namespace(q)
+    r = _bilinear("rotation", q, q)
+    return xp.reshape(r, tuple(r.shape[:-1]) + (3, 3))
+
+
+def quat_rotate_inv(q, v):
     """Rotate vectors v by the conjugate of q."""
-    return quat_rotate(torch.cat([q[..., :1], -q[..., 1:]], -1), v)
+    xp = array_namespace(q, v)
+    return quat_rotate(xp.concat([q[..., :1], -q[..., 1:]], axis=-1), v)
 
 
 # ------------------------------------------------------------------------------ tool motion
 
-@functools.lru_cache(maxsize=4)
-def _unit_z(dtype: torch.dtype) -> torch.Tensor:
-    return torch.tensor([0.0, 0.0, 1.0], dtype=dtype)
-
-
 @functools.lru_cache(maxsize=64)
-def _constants(tool: ToolSpec, dtype: torch.dtype, substeps: int) -> tuple[torch.Tensor, ...]:
-    """Per-(tool, dtype, S) constant tensors of :func:`tool_substep_poses`: built once, since
-    tensor construction was a third of a step's kinematics time (never written to)."""
-    return (torch.arange(substeps + 1, dtype=dtype).unsqueeze(-1) / substeps,  # frac (S+1, 1)
-            torch.tensor(tool.action.scale, dtype=dtype), torch.tensor(tool.pos_lower, dtype=dtype),
-            torch.tensor(tool.pos_upper, dtype=dtype), torch.tensor(UP, dtype=dtype), _unit_z(dtype))
+def _constants(tool: ToolSpec, xp, dtype, substeps: int) -> tuple:
+    """Per-(tool, array namespace, dtype, S) constant arrays of :func:`tool_substep_poses`: built
+    once, since array construction was a third of a step's kinematics time (never written to)."""
+    arr = functools.partial(xp.asarray, dtype=dtype)
+    return (xp.reshape(xp.arange(substeps + 1, dtype=dtype), (-1, 1)) / substeps,  # frac (S+1, 1)
+            arr(tool.action.scale), arr(tool.pos_lower), arr(tool.pos_upper), arr(UP), arr(UNIT_Z))
 
 
-def tool_substep_poses(tool: ToolSpec, pos: torch.Tensor, quat: torch.Tensor, aux: torch.Tensor,
-                       action: torch.Tensor, substeps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Poses of one tool at substeps 0..S of one action step.
+def tool_substep_poses(tool: ToolSpec, pos, quat, aux, action, substeps: int) -> tuple:
+    """Poses of one tool at substeps 0..S of one action step (numpy arrays or torch tensors).
 
     Args:
         tool: the tool's spec.
@@ -128,44 +194,44 @@ def tool_substep_poses(tool: ToolSpec, pos: torch.Tensor, quat: torch.Tensor, au
     Returns:
         pos (S+1, 3), quat (S+1, 4), aux (S+1, 1).
     """
-    dtype = pos.dtype
-    frac, scale, lo, hi, up, ez = _constants(tool, dtype, substeps)
+    xp = array_namespace(pos, quat, aux, action)
+    frac, scale, lo, hi, up, ez = _constants(tool, xp, pos.dtype, substeps)
     a = action * scale  # per-step displacement, world units
+    q0 = xp.broadcast_to(quat, (substeps + 1, 4))
     if tool.motion in ("rigid", "gripper"):
-        d = a[:3]
-        p = torch.minimum(torch.maximum(pos + frac * d, lo), hi)
+        p = xp.minimum(xp.maximum(pos + frac * a[:3], lo), hi)
         if a.shape[0] >= 6:
             rot = quat_from_rotvec(frac * a[3:6])
-            q = quat_mul(quat.expand_as(rot), rot) if tool.motion == "gripper" else quat_mul(rot, quat.expand_as(rot))
+            q = quat_mul(q0, rot) if tool.motion == "gripper" else quat_mul(rot, q0)
         else:
-            q = quat.expand(substeps + 1, 4)
+            q = q0
         if tool.motion == "gripper":
-            gmin, gmax = tool.gap[1], tool.gap[2]
-            x = torch.clamp(aux - frac * a[6], gmin, gmax)
+            x = xp.clip(aux - frac * a[6], tool.gap[1], tool.gap[2])
         else:
-            x = aux.expand(substeps + 1, 1)
+            x = xp.broadcast_to(aux, (substeps + 1, 1))
         return p, q, x
     if tool.motion == "rolling":
         spin, yaw, dy, slide = a[0], a[1], a[2], a[3]
         radius = tool.size[1]
         axis = quat_rotate(quat, ez)
-        d = torch.cross(axis, up, dim=-1)
-        d = d / torch.sqrt((d * d).sum() + 1e-24)
+        d = cross(axis, up)
+        d = d / xp.sqrt(xp.sum(d * d) + 1e-24)
         disp = (spin * radius + slide) * d + dy * up
-        p = torch.minimum(torch.maximum(pos + frac * disp, lo), hi)
+        p = xp.minimum(xp.maximum(pos + frac * disp, lo), hi)
         q_yaw = quat_from_rotvec(frac * (-yaw) * up)
         q_spin = quat_from_rotvec(frac * spin * ez)
-        q = quat_mul(quat_mul(q_yaw, quat.expand(substeps + 1, 4)), q_spin)
+        q = quat_mul(quat_mul(q_yaw, q0), q_spin)
         return p, q, aux + frac * spin
     raise ValueError(f"tool {tool.name} with motion {tool.motion!r} takes no action")
 
 
-def finger_poses(pos: torch.Tensor, quat: torch.Tensor, gap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def finger_poses(pos, quat, gap) -> tuple:
     """Centres (..., 2, 3) of the two gripper fingers at -+gap/2 along the local z axis."""
-    ez = quat_rotate(quat, _unit_z(pos.dtype).expand_as(pos))
+    xp = array_namespace(pos, quat, gap)
+    ez = quat_rotate(quat, xp.asarray(UNIT_Z, dtype=pos.dtype))
     a = pos - 0.5 * gap * ez
     b = pos + 0.5 * gap * ez
-    return torch.stack([a, b], -2), torch.stack([quat, quat], -2)
+    return xp.stack([a, b], axis=-2), xp.stack([quat, quat], axis=-2)
 
 
 def box_sample_points(half: tuple[float, ...], n: int = 5) -> np.ndarray:
@@ -176,23 +242,27 @@ def box_sample_points(half: tuple[float, ...], n: int = 5) -> np.ndarray:
     return pts * np.asarray(half[:3])
 
 
-def box_penetration_shift(world_pts: torch.Tensor, box_pos: torch.Tensor, box_half: torch.Tensor) -> torch.Tensor:
+def box_penetration_shift(world_pts, box_pos, box_half):
     """Translation (S, 3) that moves the deepest of the points (S, P, 3) out of a static box.
 
     The box is axis-aligned (the cutting board). The deepest point inside is moved to the box
     surface along the face normal of least penetration; if no point is inside the shift is 0.
     """
+    xp = array_namespace(world_pts, box_pos, box_half)
     rel = world_pts - box_pos
-    q = rel.abs() - box_half  # (S, P, 3); a point is inside iff all three are < 0
-    depth_pp = q.max(-1).values  # (S, P), negative inside
-    depth, idx = depth_pp.min(-1)
-    qd = q.gather(1, idx.view(-1, 1, 1).expand(-1, 1, 3)).squeeze(1)
-    rd = rel.gather(1, idx.view(-1, 1, 1).expand(-1, 1, 3)).squeeze(1)
-    normal = torch.nn.functional.one_hot(qd.argmax(-1), 3).to(world_pts.dtype) * torch.sign(rd)
-    return torch.where(depth.unsqueeze(-1) < 0, -depth.unsqueeze(-1) * normal, torch.zeros_like(rd))
+    q = xp.abs(rel) - box_half  # (S, P, 3); a point is inside iff all three are < 0
+    depth_pp = xp.max(q, axis=-1)  # (S, P), negative inside
+    idx = xp.argmin(depth_pp, axis=-1, keepdims=True)  # (S, 1)
+    depth = xp.take_along_axis(depth_pp, idx, axis=-1)  # (S, 1)
+    qd = xp.take_along_axis(q, idx[..., None], axis=1)[:, 0]  # (S, 3)
+    rd = xp.take_along_axis(rel, idx[..., None], axis=1)[:, 0]
+    axis_mask = xp.astype(xp.arange(3) == xp.argmax(qd, axis=-1, keepdims=True), rd.dtype)
+    # sign(0) = 0 would leave a sample exactly on the board's mid-plane inside: take +1 there.
+    normal = axis_mask * xp.where(rd >= 0, 1.0, -1.0)
+    return xp.where(depth < 0, -depth * normal, xp.zeros_like(rd))
 
 
-ToolTensors = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # pos (3,), quat (4,), aux (1,)
+ToolTensors = tuple  # one tool's state: pos (3,), quat (4,), aux (1,), all numpy or all torch
 
 
 class ToolRig:
@@ -201,14 +271,15 @@ class ToolRig:
     Args:
         task: the task config.
         substeps: S, substeps per action step.
-        dtype: torch dtype of poses (float64 keeps tool motion exact over long episodes).
+        dtype: torch dtype of poses (float64 keeps tool motion exact over long episodes); the
+            numpy path is always float64.
     """
 
     def __init__(self, task: TaskConfig, substeps: int, dtype: torch.dtype = torch.float64):
         self.task, self.S, self.dtype = task, substeps, dtype
         self.colliders = colliders_of(task)
         self.slices = task.action_slices()
-        self._samples: dict[str, torch.Tensor] = {}
+        samples: dict[str, np.ndarray] = {}
         for t in task.tools:
             if not t.collides_with:
                 continue
@@ -217,53 +288,91 @@ class ToolRig:
             for other in t.collides_with:
                 if task.tool(other).shape != "box" or task.tool(other).actuated:
                     raise ValueError(f"tool {t.name} may only collide with static boxes, not {other!r}")
-            self._samples[t.name] = torch.tensor(box_sample_points(t.size), dtype=dtype)
-        # (centre, half-extents) of the static boxes each sampled tool must stay out of
-        self._boards = {t.name: [(torch.tensor(task.tool(o).init_pos, dtype=dtype),
-                                  torch.tensor(task.tool(o).size, dtype=dtype)) for o in t.collides_with]
-                        for t in task.tools if t.name in self._samples}
+            samples[t.name] = box_sample_points(t.size)
+        # Per sampled tool: its surface samples (P, 3), the (centre, half-extents) of the static
+        # boxes it must stay out of, and how far from its pose a sample can be (m; a gripper's
+        # fingers sit up to half the widest gap away); numpy here, converted once per array
+        # namespace in _geometry.
+        self._collision_np = {}
+        for name, pts in samples.items():
+            t = task.tool(name)
+            reach = float(np.linalg.norm(pts, axis=-1).max()) + (0.5 * max(t.gap[1:]) if t.shape == "gripper" else 0.0)
+            boards = [(np.asarray(task.tool(o).init_pos, np.float64), np.asarray(task.tool(o).size[:3], np.float64))
+                      for o in t.collides_with]
+            self._collision_np[name] = (pts, boards, reach + 1e-9)
+        self._collision: dict = {}
 
-    def initial_states(self, overrides: dict[str, np.ndarray] | None = None) -> dict[str, ToolTensors]:
-        """Start state of every tool; ``overrides`` maps tool name -> start position (3,)."""
+    def _geometry(self, xp, dtype) -> dict:
+        key = (xp.__name__, dtype)
+        if key not in self._collision:
+            self._collision[key] = {name: (xp.asarray(pts, dtype=dtype),
+                                           [(xp.asarray(c, dtype=dtype), xp.asarray(h, dtype=dtype)) for c, h in boards],
+                                           reach)
+                                    for name, (pts, boards, reach) in self._collision_np.items()}
+        return self._collision[key]
+
+    def _push_out_of_boards(self, tool: ToolSpec, geometry: tuple, p, q, x):
+        """Positions p (S+1, 3) shifted so that the tool's surface samples leave every board."""
+        xp = array_namespace(p, q, x)
+        pts, boards, reach = geometry
+        world = None  # (S+1, P, 3) samples in the world frame, once needed
+        for b_pos, b_half in boards:
+            # Every sample lies within `reach` of p: a tool that far from the board at every
+            # substep cannot touch it (most steps), and the samples are not needed.
+            gap = xp.maximum(xp.abs(p - b_pos) - b_half, 0.0)
+            if bool(xp.all(xp.sum(gap * gap, axis=-1) > reach * reach)):
+                continue
+            if world is None and tool.shape == "gripper":
+                centres, quats = finger_poses(p, q, x)  # (S+1, 2, 3), (S+1, 2, 4)
+                world = xp.matmul(pts[None, None], xp.matrix_transpose(quat_to_matrix(quats))) + centres[:, :, None]
+                world = xp.reshape(world, (world.shape[0], -1, 3))
+            elif world is None:
+                world = xp.matmul(pts[None], xp.matrix_transpose(quat_to_matrix(q))) + p[:, None]
+            shift = box_penetration_shift(world, b_pos, b_half)
+            p = p + shift
+            world = world + shift[:, None]
+        return p
+
+    def initial_states(self, overrides: dict[str, np.ndarray] | None = None, numpy: bool = False
+                       ) -> dict[str, ToolTensors]:
+        """Start state of every tool; ``overrides`` maps tool name -> start position (3,).
+
+        Torch tensors of ``dtype`` by default; float64 numpy arrays with ``numpy=True``.
+        """
         out = {}
         for t in self.task.tools:
             pos = np.asarray((overrides or {}).get(t.name, t.init_pos), dtype=np.float64)
             aux = t.gap[0] if t.motion == "gripper" else 0.0
-            out[t.name] = (torch.tensor(pos, dtype=self.dtype), torch.tensor(t.init_quat, dtype=self.dtype),
-                           torch.tensor([aux], dtype=self.dtype))
+            arrs = (pos, np.asarray(t.init_quat, np.float64), np.asarray([aux], np.float64))
+            out[t.name] = arrs if numpy else tuple(torch.tensor(a, dtype=self.dtype) for a in arrs)
         return out
 
-    def step(self, states: dict[str, ToolTensors], action: torch.Tensor
-             ) -> tuple[torch.Tensor, torch.Tensor, dict[str, ToolTensors]]:
+    def step(self, states: dict[str, ToolTensors], action) -> tuple:
         """Collider poses over one action step and the tools' states at its end.
 
         Args:
-            states: tool name -> (pos (3,), quat (4,), aux (1,)) at the start of the step.
-            action: (A,) full normalized action vector, already clipped to [-1, 1].
+            states: tool name -> (pos (3,), quat (4,), aux (1,)) at the start of the step, numpy
+                arrays or torch tensors (gradients flow through torch ones).
+            action: (A,) full normalized action vector, already clipped to [-1, 1], of the same
+                array type.
 
         Returns:
-            col_pos (S+1, K, 3), col_quat (S+1, K, 4) in collider order, and the new states.
+            col_pos (S+1, K, 3), col_quat (S+1, K, 4) in collider order, and the new states, in
+            the input's array type.
         """
         S = self.S
+        xp = array_namespace(action)
+        geometry = self._geometry(xp, action.dtype)
         poses: dict[str, ToolTensors] = {}
         for t in self.task.tools:
             pos, quat, aux = states[t.name]
             if t.actuated:
                 p, q, x = tool_substep_poses(t, pos, quat, aux, action[self.slices[t.name]], S)
             else:
-                p, q, x = pos.expand(S + 1, 3), quat.expand(S + 1, 4), aux.expand(S + 1, 1)
-            if t.name in self._samples:
-                pts = self._samples[t.name]
-                if t.shape == "gripper":
-                    centres, quats = finger_poses(p, q, x)
-                    world = torch.cat([quat_rotate(quats[:, i:i + 1], pts.unsqueeze(0)) + centres[:, i:i + 1]
-                                       for i in range(2)], 1)
-                else:
-                    world = quat_rotate(q.unsqueeze(1), pts.unsqueeze(0)) + p.unsqueeze(1)
-                for b_pos, b_half in self._boards[t.name]:
-                    shift = box_penetration_shift(world, b_pos, b_half)
-                    p = p + shift
-                    world = world + shift.unsqueeze(1)
+                p, q, x = (xp.broadcast_to(pos, (S + 1, 3)), xp.broadcast_to(quat, (S + 1, 4)),
+                           xp.broadcast_to(aux, (S + 1, 1)))
+            if t.name in geometry:
+                p = self._push_out_of_boards(t, geometry[t.name], p, q, x)
             poses[t.name] = (p, q, x)
         col_pos, col_quat, fingers = [], [], {}
         for c in self.colliders:
@@ -279,4 +388,4 @@ class ToolRig:
                 col_pos.append(p)
                 col_quat.append(q)
         new_states = {name: (p[-1], q[-1], x[-1]) for name, (p, q, x) in poses.items()}
-        return torch.stack(col_pos, 1), torch.stack(col_quat, 1), new_states
+        return xp.stack(col_pos, axis=1), xp.stack(col_quat, axis=1), new_states

@@ -19,6 +19,7 @@ Units: metres, seconds, simulator frame (y up). ``p_mass = density * p_vol``.
 
 
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +27,7 @@ import taichi as ti
 
 from diffskill_ros.config import PhysicsConfig, Resolution
 from diffskill_ros.sim.backend import init_taichi, real_dtype
-from diffskill_ros.sim.sdf import BOX, KNIFE, quat_rotate, quat_rotate_inv, sdf_normal_static
+from diffskill_ros.sim.sdf import BOX, KNIFE, bounding_radius, quat_rotate, quat_rotate_inv, sdf_normal_static
 from diffskill_ros.sim.svd3 import svd3
 
 
@@ -99,6 +100,9 @@ class MPMSolver:
         self._floor = physics.floor_height
         self._margin = physics.wall_margin
         self._softness = physics.contact_softness
+        # Largest SDF value at which a node still feels a tool: phi <= 0, or influence
+        # exp(-softness phi) > 0.1 (see _collide).
+        self._contact_reach = math.log(10.0) / self._softness if self._softness > 0 else 0.0
         self._origin = res.grid_origin
         self._shape = gshape
         self._hi = tuple(o + (n - 1) * res.dx for o, n in zip(res.grid_origin, gshape))
@@ -228,10 +232,7 @@ class MPMSolver:
         """Copy the particle state of frame ``src`` to frame ``dst`` (start the next action step)."""
         ti.loop_config(serialize=self._serial)
         for p in range(n):
-            self.x[dst, p] = self.x[src, p]
-            self.v[dst, p] = self.v[src, p]
-            self.C[dst, p] = self.C[src, p]
-            self.F[dst, p] = self.F[src, p]
+            self._copy_at(src, dst, p)
 
     # ------------------------------------------------------------------ forward kernels
 
@@ -279,7 +280,11 @@ class MPMSolver:
         nrm = eps_hat.norm(1e-20)
         # Branch-free return mapping (autodiff-friendly): shrink the deviator by max(dgamma, 0).
         dgamma = nrm - self._yield / (2.0 * self._mu)
-        sig_new = ti.exp(eps - (ti.max(dgamma, 0.0) / nrm) * eps_hat)
+        # Elastic particles keep sig (clamped), exp(log(m)) = m: no exp for them. The adjoint
+        # (_pointwise_grad_at) recomputes the general formula, equal to rounding.
+        sig_new = ti.max(sig, self._min_sig)
+        if dgamma > 0:
+            sig_new = ti.exp(eps - (dgamma / nrm) * eps_hat)
         U = self.U[s, p]
         V = self.V[s, p]
         F_new = U @ ti.Matrix([[sig_new[0], 0.0, 0.0], [0.0, sig_new[1], 0.0], [0.0, 0.0, sig_new[2]]]) @ V.transpose()
@@ -350,7 +355,15 @@ class MPMSolver:
         mu = ti.static(self.colliders[c].friction)
         pos1 = self.col_pos[s + 1, c]
         q1 = self.col_quat[s + 1, c]
-        phi, n_local = sdf_normal_static(kind, size, quat_rotate_inv(q1, xw - pos1))
+        # Contact acts where phi < reach; phi >= |xw - pos1| - bounding radius, so nodes outside
+        # the bounding sphere grown by the reach skip the SDF (most of the dough's nodes, most
+        # substeps). Exact: those nodes are inactive either way.
+        near_r = ti.static(bounding_radius(kind, size) + self._contact_reach + 1e-6)
+        phi = 1.0
+        n_local = ti.Vector([0.0, 0.0, 1.0])
+        rel = xw - pos1
+        if rel.norm_sqr() < near_r * near_r:
+            phi, n_local = sdf_normal_static(kind, size, quat_rotate_inv(q1, rel))
         influence = ti.min(ti.exp(-phi * self._softness), 1.0)
         out = v
         active = 0
@@ -443,6 +456,18 @@ class MPMSolver:
         for d in ti.static(range(3)):  # an empty box when there are no particles
             self.box[s, 1][d] = ti.max(self.box[s, 1][d], self.box[s, 0][d])
 
+    @ti.func
+    def _box_serial(self, s, n):
+        """:meth:`_box_at` for serial loops: min/max in locals, not atomics on the field."""
+        lo = ti.Vector(self._shape, ti.i32)
+        hi = ti.Vector([0, 0, 0])
+        for p in range(n):
+            base, _ = self._stencil(self.x[s, p])
+            lo = ti.min(lo, base)
+            hi = ti.max(hi, base + 3)
+        self.box[s, 0] = lo
+        self.box[s, 1] = ti.max(hi, lo)  # an empty box when there are no particles
+
     @ti.kernel
     def compute_box(self, s: ti.i32, n: ti.i32):
         """Node box [lo, hi) of substep s's P2G stencils."""
@@ -458,8 +483,12 @@ class MPMSolver:
         # One node more on each side: the contact-normal mass gradient reads the neighbours.
         lo = ti.max(self.box[s, 0] - 1, 0)
         hi = ti.min(self.box[s, 1] + 1, ti.Vector(self._shape, ti.i32))
-        for I in ti.grouped(ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2]))):
-            self._clear_grid_at(s, I)
+        # Nested loops, not ti.grouped(ndrange): a serial ndrange recovers each index with integer
+        # division and modulo, which cost as much as the stores here.
+        for i in range(lo[0], hi[0]):
+            for j in range(lo[1], hi[1]):
+                for k in range(lo[2], hi[2]):
+                    self._clear_grid_at(s, ti.Vector([i, j, k]))
 
     @ti.func
     def _g2p_at(self, s, p):
@@ -486,24 +515,70 @@ class MPMSolver:
         for p in range(n):
             self._g2p_at(s, p)
 
+    @ti.func
+    def _copy_at(self, src, dst, p):
+        self.x[dst, p] = self.x[src, p]
+        self.v[dst, p] = self.v[src, p]
+        self.C[dst, p] = self.C[src, p]
+        self.F[dst, p] = self.F[src, p]
+
+    @ti.func
+    def _health_at(self, f, p):
+        """(1, 0) for a non-finite particle of frame f, else (0, its speed)."""
+        bad = 0
+        for i in ti.static(range(3)):
+            xi, vi = self.x[f, p][i], self.v[f, p][i]
+            if ti.math.isnan(xi) or ti.math.isnan(vi) or ti.abs(vi) > 1e30 or ti.abs(xi) > 1e30:
+                bad = 1
+        speed = 0.0
+        if not bad:
+            speed = self.v[f, p].norm()
+        return bad, speed
+
     @ti.kernel
-    def _run_fused(self, n: ti.i32):
-        # One launch per action step: the substep loop is serial, so the phases run in order.
+    def _advance_fused(self, n: ti.i32, pos: ti.types.ndarray(dtype=ti.f64, ndim=3),
+                       quat: ti.types.ndarray(dtype=ti.f64, ndim=3), src: ti.i32, dst: ti.i32,
+                       max_speed: ti.f64) -> ti.types.vector(2, ti.f64):
+        # One launch per action step (Taichi's launch costs ~35 us here, ~6% of a step): pose
+        # upload, frame copy, the S substeps, the health check and the conditional copy back.
+        # One serial outer loop, so the phases run in order and locals carry between them.
         ti.loop_config(serialize=True)
-        for s in range(self.S):
+        for _ in range(1):
+            for t in range(self.S + 1):
+                for c in range(self.K):
+                    self.col_pos[t, c] = ti.Vector([pos[t, c, 0], pos[t, c, 1], pos[t, c, 2]], self.real)
+                    self.col_quat[t, c] = ti.Vector([quat[t, c, 0], quat[t, c, 1], quat[t, c, 2], quat[t, c, 3]],
+                                                    self.real)
+            if src != 0:
+                for p in range(n):
+                    self._copy_at(src, 0, p)
+            for s in range(self.S):
+                for p in range(n):
+                    self._compute_F_tmp_at(s, p)
+                    self._svd_at(s, p)
+                    self._plasticity_stress_at(s, p)
+                self._box_serial(s, n)
+                self._clear_box(s)
+                for p in range(n):
+                    self._p2g_at(s, p)
+                lo, hi = self.box[s, 0], self.box[s, 1]
+                for i in range(lo[0], hi[0]):  # nested, see _clear_box
+                    for j in range(lo[1], hi[1]):
+                        for k in range(lo[2], hi[2]):
+                            self._grid_op_at(s, ti.Vector([i, j, k]))
+                for p in range(n):
+                    self._g2p_at(s, p)
+            n_bad, vmax = 0, 0.0
             for p in range(n):
-                self._compute_F_tmp_at(s, p)
-                self._svd_at(s, p)
-                self._plasticity_stress_at(s, p)
-            self._box_at(s, n)
-            self._clear_box(s)
-            for p in range(n):
-                self._p2g_at(s, p)
-            lo, hi = self.box[s, 0], self.box[s, 1]
-            for I in ti.grouped(ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2]))):
-                self._grid_op_at(s, I)
-            for p in range(n):
-                self._g2p_at(s, p)
+                bad, speed = self._health_at(self.S, p)
+                n_bad += bad
+                vmax = ti.max(vmax, speed)
+            self.diag[0] = n_bad
+            self.diag[1] = vmax
+            if dst >= 0 and n_bad == 0 and vmax <= max_speed:
+                for p in range(n):
+                    self._copy_at(self.S, dst, p)
+        return ti.Vector([self.diag[0], self.diag[1]], ti.f64)
 
     def substep(self, s: int) -> None:
         """Advance frame s -> s+1."""
@@ -517,17 +592,42 @@ class MPMSolver:
         self.grid_op(s, *self.grid_box(s))
         self.g2p(s, n)
 
-    def run(self) -> None:
-        """Run all S substeps of one action step: frame 0 -> frame S.
+    def advance(self, col_pos: np.ndarray, col_quat: np.ndarray, src: int = 0, dst: int = -1,
+                max_speed: float = math.inf) -> tuple[int, float]:
+        """One action step: frame ``src`` -> frames 0..S, then frame S -> ``dst`` if healthy.
 
-        Serial solvers run the whole step in one fused kernel (the same funcs as the per-phase
-        kernels that the backward pass replays); parallel ones launch each phase.
+        Args:
+            col_pos: (S+1, K, 3) collider positions at substeps 0..S, metres.
+            col_quat: (S+1, K, 4) collider orientations (w, x, y, z).
+            src: frame the step starts from (copied to frame 0 unless it is 0).
+            dst: frame that receives the result if no particle is non-finite and none is faster
+                than ``max_speed`` (m/s); -1 keeps it in frame S only.
+
+        Returns:
+            (number of non-finite particles, max speed in m/s) at frame S.
+
+        Serial solvers run it all in one fused kernel (the same funcs as the per-phase kernels
+        that the backward pass replays); parallel ones launch each phase.
         """
+        pos = np.ascontiguousarray(col_pos, dtype=np.float64)
+        quat = np.ascontiguousarray(col_quat, dtype=np.float64)
+        if pos.shape != (self.S + 1, self.K, 3) or quat.shape != (self.S + 1, self.K, 4):
+            raise ValueError(f"expected poses (S+1, K, 3|4) = ({self.S + 1}, {self.K}, 3|4), got "
+                             f"{pos.shape}, {quat.shape}")
         if self._serial:
-            self._run_fused(self.n)
-            return
+            if self.K == 0:  # an empty array has no data to pass; the kernel reads none of it
+                pos, quat = np.zeros((self.S + 1, 1, 3)), np.zeros((self.S + 1, 1, 4))
+            bad, vmax = self._advance_fused(self.n, pos, quat, src, dst, float(max_speed))
+            return int(bad), float(vmax)
+        self.set_collider_poses(pos, quat)
+        if src != 0:
+            self.copy_frame(src, 0, self.n)
         for s in range(self.S):
             self.substep(s)
+        bad, vmax = self.health(self.S)
+        if dst >= 0 and bad == 0 and vmax <= max_speed:
+            self.copy_frame(self.S, dst, self.n)
+        return bad, vmax
 
     @ti.kernel
     def _check(self, f: ti.i32, n: ti.i32):
@@ -535,15 +635,11 @@ class MPMSolver:
         self.diag[1] = 0.0
         ti.loop_config(serialize=self._serial)
         for p in range(n):
-            bad = 0
-            for i in ti.static(range(3)):
-                xi, vi = self.x[f, p][i], self.v[f, p][i]
-                if ti.math.isnan(xi) or ti.math.isnan(vi) or ti.abs(vi) > 1e30 or ti.abs(xi) > 1e30:
-                    bad = 1
+            bad, speed = self._health_at(f, p)
             if bad:
                 self.diag[0] += 1.0
             else:
-                ti.atomic_max(self.diag[1], self.v[f, p].norm())
+                ti.atomic_max(self.diag[1], speed)
 
     def health(self, frame: int) -> tuple[int, float]:
         """(number of non-finite particles, max speed in m/s) at ``frame``."""

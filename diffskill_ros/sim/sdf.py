@@ -126,6 +126,13 @@ def sdf_numpy(kind: int, size, pos, quat, x: np.ndarray) -> np.ndarray:
     return np.maximum(box, wedge)
 
 
+def bounding_radius(kind: int, size) -> float:
+    """Radius (m) of a ball about the collider's origin that contains it: SDF >= |x| - radius."""
+    if kind == CAPSULE:
+        return float(size[0]) + float(size[1])
+    return math.sqrt(sum(float(h) ** 2 for h in size[:3]))  # box and knife: the box's corner
+
+
 # ---------------------------------------------------------------- static dispatch + analytic normals
 # The physics kernels know each collider's kind at compile time. Dispatching statically and using
 # analytic normals (instead of 6 extra SDF evaluations) keeps the autodiff of the grid update

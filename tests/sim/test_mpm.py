@@ -150,8 +150,14 @@ def test_diverging_simulation_raises_naming_the_step(env):
     env.set_state(blown)
     with pytest.raises(SimulationDiverged, match="step"):
         for _ in range(5):
+            before = env.get_state()
             env.step(np.zeros(env.action_dim))
-    assert np.isfinite(env.particles()).all()  # never left NaN in the state
+    after = env.get_state()
+    assert np.isfinite(after.x).all()  # never left NaN in the state
+    for got, want in zip((after.x, after.v, after.C, after.F), (before.x, before.v, before.C, before.F)):
+        np.testing.assert_array_equal(got, want)  # the failed step changed nothing
+    assert after.step == before.step
+    np.testing.assert_array_equal(after.tools["spatula"].pos, before.tools["spatula"].pos)
 
 
 def test_particle_volume_formula_does_not_change_dynamics(task):
