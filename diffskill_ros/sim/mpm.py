@@ -216,8 +216,23 @@ class MPMSolver:
         self._arrays_to_fields(frame, self.n, *self._grads(), *(np.ascontiguousarray(a) for a in (gx, gv, gC, gF)))
 
     def collider_grads(self) -> tuple[np.ndarray, np.ndarray]:
-        """Gradients w.r.t. collider poses: pos (S+1, K, 3), quat (S+1, K, 4)."""
-        return self.col_pos.grad.to_numpy()[:, : self.K], self.col_quat.grad.to_numpy()[:, : self.K]
+        """Gradients w.r.t. collider poses: pos (S+1, K, 3), quat (S+1, K, 4), float64."""
+        gpos, gquat = np.zeros((self.S + 1, self.K, 3)), np.zeros((self.S + 1, self.K, 4))
+        if self.K:
+            self._collider_grads_to(gpos, gquat)  # one launch; Field.to_numpy costs ~150 us each
+        return gpos, gquat
+
+    @ti.kernel
+    def _collider_grads_to(self, gpos: ti.types.ndarray(dtype=ti.f64, ndim=3),
+                           gquat: ti.types.ndarray(dtype=ti.f64, ndim=3)):
+        ti.loop_config(serialize=True)
+        for t in range(self.S + 1):
+            for c in range(self.K):
+                for d in ti.static(range(3)):
+                    gpos[t, c, d] = self.col_pos.grad[t, c][d]
+                for d in ti.static(range(4)):
+                    gquat[t, c, d] = self.col_quat.grad[t, c][d]
+
 
     def set_collider_poses(self, pos: np.ndarray, quat: np.ndarray) -> None:
         """Collider poses for substeps 0..S: pos (S+1, K, 3), quat (S+1, K, 4) (w, x, y, z)."""
@@ -438,10 +453,16 @@ class MPMSolver:
         self.grid_v[s, I] = v_out
 
     @ti.kernel
-    def grid_op(self, s: ti.i32, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
-        """Grid update over nodes [lo, hi): momentum -> velocity, gravity, tool contact, floor, walls."""
+    def grid_op(self, s: ti.i32):
+        """Grid update over substep s's node box: momentum -> velocity, gravity, tool contact, floor, walls.
+
+        The box comes from the ``box`` field, not from arguments: Taichi's Python side spends
+        ~35 us marshalling two vector arguments per launch, and the backward launches this
+        kernel's adjoint every substep.
+        """
         ti.loop_config(serialize=self._serial)
-        for I in ti.grouped(ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2]))):
+        for I in ti.grouped(ti.ndrange((self.box[s, 0][0], self.box[s, 1][0]), (self.box[s, 0][1], self.box[s, 1][1]),
+                                       (self.box[s, 0][2], self.box[s, 1][2]))):
             self._grid_op_at(s, I)
 
     @ti.func
@@ -589,7 +610,7 @@ class MPMSolver:
         self.clear_grid(s)
         self.compute_box(s, n)
         self.p2g(s, n)
-        self.grid_op(s, *self.grid_box(s))
+        self.grid_op(s)
         self.g2p(s, n)
 
     def advance(self, col_pos: np.ndarray, col_quat: np.ndarray, src: int = 0, dst: int = -1,
@@ -693,18 +714,21 @@ class MPMSolver:
         gv = ti.Vector([0.0, 0.0, 0.0])
         gA = ti.Matrix.zero(self.real, 3, 3)
         gfx = ti.Vector([0.0, 0.0, 0.0])
-        for i, j, k in ti.ndrange(3, 3, 3):
-            off = ti.Vector([i, j, k])
-            dpos = (ti.cast(off, self.real) - fx) * self._dx
-            weight = W[i, 0] * W[j, 1] * W[k, 2]
-            grad_w = ti.Vector([dW[i, 0] * W[j, 1] * W[k, 2], W[i, 0] * dW[j, 1] * W[k, 2],
-                                W[i, 0] * W[j, 1] * dW[k, 2]])
-            gmv = self.grid_mv.grad[s, base + off]
-            gm = self.grid_m.grad[s, base + off]
-            gv += (weight * self._p_mass) * gmv
-            gA += weight * gmv.outer_product(dpos)
-            gfx += (gmv.dot(mv + A @ dpos) + gm * self._p_mass) * grad_w
-            gfx -= (weight * self._dx) * (A.transpose() @ gmv)
+        # Nested loops rather than ndrange(3, 3, 3): see _clear_box.
+        for i in range(3):
+            for j in range(3):
+                for k in range(3):
+                    off = ti.Vector([i, j, k])
+                    dpos = (ti.cast(off, self.real) - fx) * self._dx
+                    weight = W[i, 0] * W[j, 1] * W[k, 2]
+                    grad_w = ti.Vector([dW[i, 0] * W[j, 1] * W[k, 2], W[i, 0] * dW[j, 1] * W[k, 2],
+                                        W[i, 0] * W[j, 1] * dW[k, 2]])
+                    gmv = self.grid_mv.grad[s, base + off]
+                    gm = self.grid_m.grad[s, base + off]
+                    gv += (weight * self._p_mass) * gmv
+                    gA += weight * gmv.outer_product(dpos)
+                    gfx += (gmv.dot(mv + A @ dpos) + gm * self._p_mass) * grad_w
+                    gfx -= (weight * self._dx) * (A.transpose() @ gmv)
         self.v.grad[s, p] += gv
         self.affine.grad[s, p] += gA
         self.x.grad[s, p] += self._inv_dx * gfx
@@ -805,23 +829,27 @@ class MPMSolver:
     @ti.kernel
     def _zero_grads(self, n: ti.i32):
         # Only what the backward reads: n particles (not the capacity), each substep's grid box.
+        # Nested loops, not ndrange (see _clear_box); the outer one is parallel unless serial.
         ti.loop_config(serialize=self._serial)
-        for f, p in ti.ndrange(self.S + 2, n):
-            self.x.grad[f, p] = ti.Vector([0.0, 0.0, 0.0])
-            self.v.grad[f, p] = ti.Vector([0.0, 0.0, 0.0])
-            self.C.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
-            self.F.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
+        for f in range(self.S + 2):
+            for p in range(n):
+                self.x.grad[f, p] = ti.Vector([0.0, 0.0, 0.0])
+                self.v.grad[f, p] = ti.Vector([0.0, 0.0, 0.0])
+                self.C.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
+                self.F.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
+                if f < self.S:
+                    self.affine.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
         ti.loop_config(serialize=self._serial)
-        for s, p in ti.ndrange(self.S, n):
-            self.affine.grad[s, p] = ti.Matrix.zero(self.real, 3, 3)
-        ti.loop_config(serialize=True)
         for s in range(self.S):
             lo = ti.max(self.box[s, 0] - 1, 0)
             hi = ti.min(self.box[s, 1] + 1, ti.Vector(self._shape, ti.i32))
-            for I in ti.grouped(ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2]))):
-                self.grid_mv.grad[s, I] = ti.Vector([0.0, 0.0, 0.0])
-                self.grid_v.grad[s, I] = ti.Vector([0.0, 0.0, 0.0])
-                self.grid_m.grad[s, I] = 0.0
+            for i in range(lo[0], hi[0]):
+                for j in range(lo[1], hi[1]):
+                    for k in range(lo[2], hi[2]):
+                        I = ti.Vector([i, j, k])
+                        self.grid_mv.grad[s, I] = ti.Vector([0.0, 0.0, 0.0])
+                        self.grid_v.grad[s, I] = ti.Vector([0.0, 0.0, 0.0])
+                        self.grid_m.grad[s, I] = 0.0
         ti.loop_config(serialize=self._serial)
         for f, c in ti.ndrange(self.S + 1, self.col_pos.shape[1]):
             self.col_pos.grad[f, c] = ti.Vector([0.0, 0.0, 0.0])
@@ -837,9 +865,8 @@ class MPMSolver:
         Two launches per substep: the grid update's adjoint, then all particle adjoints (see
         :meth:`particle_grad`).
         """
-        boxes = self.box.to_numpy()
         n = self.n
         self.particle_grad(self.S, n)
         for s in reversed(range(self.S)):
-            self.grid_op.grad(s, boxes[s, 0], boxes[s, 1])
+            self.grid_op.grad(s)
             self.particle_grad(s, n)
