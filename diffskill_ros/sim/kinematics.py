@@ -149,6 +149,18 @@ def quat_from_rotvec(w):
     return xp.concat([xp.cos(half), w * k], axis=-1)
 
 
+def _axis_quat(angle, axis: int):
+    """Quaternions (..., 4) of rotations by angle (..., 1) rad about the coordinate axis whose
+    quaternion component is ``axis`` (1 = x, 2 = y, 3 = z): (cos a/2, sin a/2 e). Fewer array
+    calls than quat_from_rotvec, and smooth at 0."""
+    xp = array_namespace(angle)
+    half = 0.5 * angle
+    zero = xp.zeros_like(half)
+    parts = [xp.cos(half), zero, zero, zero]
+    parts[axis] = xp.sin(half)
+    return xp.concat(parts, axis=-1)
+
+
 def quat_rotate(q, v):
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
     u, w = q[..., 1:], q[..., :1]
@@ -218,8 +230,8 @@ def tool_substep_poses(tool: ToolSpec, pos, quat, aux, action, substeps: int) ->
         d = d / xp.sqrt(xp.sum(d * d) + 1e-24)
         disp = (spin * radius + slide) * d + dy * up
         p = xp.minimum(xp.maximum(pos + frac * disp, lo), hi)
-        q_yaw = quat_from_rotvec(frac * (-yaw) * up)
-        q_spin = quat_from_rotvec(frac * spin * ez)
+        q_yaw = _axis_quat(frac * (-yaw), 2)  # about world y (up): quaternion component 2
+        q_spin = _axis_quat(frac * spin, 3)  # about the pin's local z: component 3
         q = quat_mul(quat_mul(q_yaw, q0), q_spin)
         return p, q, aux + frac * spin
     raise ValueError(f"tool {tool.name} with motion {tool.motion!r} takes no action")

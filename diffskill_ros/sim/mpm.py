@@ -557,18 +557,18 @@ class MPMSolver:
         return bad, speed
 
     @ti.kernel
-    def _advance_fused(self, n: ti.i32, pos: ti.types.ndarray(dtype=ti.f64, ndim=3),
-                       quat: ti.types.ndarray(dtype=ti.f64, ndim=3), src: ti.i32, dst: ti.i32,
+    def _advance_fused(self, n: ti.i32, pose: ti.types.ndarray(dtype=ti.f64, ndim=3), src: ti.i32, dst: ti.i32,
                        max_speed: ti.f64) -> ti.types.vector(2, ti.f64):
-        # One launch per action step (Taichi's launch costs ~35 us here, ~6% of a step): pose
-        # upload, frame copy, the S substeps, the health check and the conditional copy back.
+        # One launch per action step (Taichi's launch costs ~25 us here, each numpy argument
+        # ~25 us more): pose upload (pose = pos | quat, (S+1, K, 7)), frame copy, the S substeps,
+        # the health check and the conditional copy back.
         # One serial outer loop, so the phases run in order and locals carry between them.
         ti.loop_config(serialize=True)
         for _ in range(1):
             for t in range(self.S + 1):
                 for c in range(self.K):
-                    self.col_pos[t, c] = ti.Vector([pos[t, c, 0], pos[t, c, 1], pos[t, c, 2]], self.real)
-                    self.col_quat[t, c] = ti.Vector([quat[t, c, 0], quat[t, c, 1], quat[t, c, 2], quat[t, c, 3]],
+                    self.col_pos[t, c] = ti.Vector([pose[t, c, 0], pose[t, c, 1], pose[t, c, 2]], self.real)
+                    self.col_quat[t, c] = ti.Vector([pose[t, c, 3], pose[t, c, 4], pose[t, c, 5], pose[t, c, 6]],
                                                     self.real)
             if src != 0:
                 for p in range(n):
@@ -636,9 +636,9 @@ class MPMSolver:
             raise ValueError(f"expected poses (S+1, K, 3|4) = ({self.S + 1}, {self.K}, 3|4), got "
                              f"{pos.shape}, {quat.shape}")
         if self._serial:
-            if self.K == 0:  # an empty array has no data to pass; the kernel reads none of it
-                pos, quat = np.zeros((self.S + 1, 1, 3)), np.zeros((self.S + 1, 1, 4))
-            bad, vmax = self._advance_fused(self.n, pos, quat, src, dst, float(max_speed))
+            # an empty array has no data to pass; with K = 0 the kernel reads none of it
+            pose = np.concatenate([pos, quat], -1) if self.K else np.zeros((self.S + 1, 1, 7))
+            bad, vmax = self._advance_fused(self.n, pose, src, dst, float(max_speed))
             return int(bad), float(vmax)
         self.set_collider_poses(pos, quat)
         if src != 0:
@@ -696,7 +696,8 @@ class MPMSolver:
             cdot = gC @ dpos
             self.grid_v.grad[s, base + off] += weight * (gv + 4.0 * self._inv_dx * cdot)
             gfx += (gv.dot(g_v) + 4.0 * self._inv_dx * g_v.dot(cdot)) * grad_w
-            gfx -= (4.0 * self._inv_dx * weight) * (gC.transpose() @ g_v)
+        # sum_i w_i gC^T g_v_i = gC^T new_v (new_v = sum_i w_i g_v_i, the forward's result).
+        gfx -= (4.0 * self._inv_dx) * (gC.transpose() @ new_v)
         self.x.grad[s, p] += gx1 + self._inv_dx * gfx
 
     @ti.func
@@ -711,7 +712,7 @@ class MPMSolver:
         dW = ti.Matrix.rows([dw[0], dw[1], dw[2]])
         mv = self._p_mass * self.v[s, p]
         A = self.affine[s, p]
-        gv = ti.Vector([0.0, 0.0, 0.0])
+        sw = ti.Vector([0.0, 0.0, 0.0])  # sum of weight * grid_mv.grad over the stencil
         gA = ti.Matrix.zero(self.real, 3, 3)
         gfx = ti.Vector([0.0, 0.0, 0.0])
         # Nested loops rather than ndrange(3, 3, 3): see _clear_box.
@@ -725,10 +726,12 @@ class MPMSolver:
                                         W[i, 0] * W[j, 1] * dW[k, 2]])
                     gmv = self.grid_mv.grad[s, base + off]
                     gm = self.grid_m.grad[s, base + off]
-                    gv += (weight * self._p_mass) * gmv
+                    sw += weight * gmv
                     gA += weight * gmv.outer_product(dpos)
                     gfx += (gmv.dot(mv + A @ dpos) + gm * self._p_mass) * grad_w
-                    gfx -= (weight * self._dx) * (A.transpose() @ gmv)
+        # The terms linear in weight * gmv, summed once: sum_i w_i A^T gmv_i = A^T sw.
+        gv = self._p_mass * sw
+        gfx -= self._dx * (A.transpose() @ sw)
         self.v.grad[s, p] += gv
         self.affine.grad[s, p] += gA
         self.x.grad[s, p] += self._inv_dx * gfx

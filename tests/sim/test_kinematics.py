@@ -85,3 +85,28 @@ def test_board_push_out_leaves_no_sample_inside(task_name):
             assert depth.min() > -1e-9, f"{tool.name} sample {-depth.min():.2e} m inside the board"
             touched |= bool((depth.min(-1) < 1e-6).any())
     assert touched, "the tool never reached the board: the test does not exercise the push-out"
+
+
+def test_axis_quaternions_match_rotation_vectors():
+    angle = np.linspace(-2.0, 2.0, 9)[:, None]
+    for comp, axis in ((1, (1.0, 0.0, 0.0)), (2, (0.0, 1.0, 0.0)), (3, (0.0, 0.0, 1.0))):
+        np.testing.assert_allclose(K._axis_quat(angle, comp), K.quat_from_rotvec(angle * np.array(axis)), atol=1e-15)
+
+
+def test_rolling_pin_rolls_without_slip_and_yaws_about_up():
+    """Closed-form check of the rolling motion: a pure spin moves the centre by spin * radius
+    along axis x up, a pure yaw turns the pin axis about +y by -yaw."""
+    task = load_task("LiftSpread")
+    pin = task.tool("rolling_pin")
+    sc = np.asarray(pin.action.scale)
+    pos, quat, aux = (np.array(pin.init_pos, np.float64), np.array(pin.init_quat, np.float64), np.zeros(1))
+    axis = K.quat_rotate(quat, np.array([0.0, 0.0, 1.0]))
+    d = np.cross(axis, [0.0, 1.0, 0.0])
+    d /= np.linalg.norm(d)
+    p, q, x = K.tool_substep_poses(pin, pos, quat, aux, np.array([0.5, 0.0, 0.0, 0.0]), 10)
+    np.testing.assert_allclose(p[-1] - p[0], 0.5 * sc[0] * pin.size[1] * d, atol=1e-12)
+    np.testing.assert_allclose(x[-1], [0.5 * sc[0]], atol=1e-12)
+    p, q, x = K.tool_substep_poses(pin, pos, quat, aux, np.array([0.0, 0.5, 0.0, 0.0]), 10)
+    yaw = -0.5 * sc[1]
+    ry = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+    np.testing.assert_allclose(K.quat_rotate(q[-1], np.array([0.0, 0.0, 1.0])), ry @ axis, atol=1e-12)
