@@ -170,3 +170,36 @@ def test_bench_train_smoke():
     assert set(r["stages"]) == {"vae", "skills", "bc"}
     assert all(s["samples_per_s"] > 0 and s["wall_s"] > 0 for s in r["stages"].values())
     assert r["projected_full_training_s"] > 0
+
+
+def test_policy_goals_swap_in_reconstructions_where_asked(tmp_path):
+    from diffskill_ros.data import DemoDataset
+    from diffskill_ros.train.prepared import PreparedData
+    from diffskill_ros.train.sampling import PolicyBatch
+    from diffskill_ros.train.skills_stage import _Reconstructions, policy_goals
+
+    make_synthetic_dataset(tmp_path / "d", n_traj=3, T=3, seed=0)
+    data = PreparedData.from_dataset(DemoDataset.load(tmp_path / "d"))
+    # "reconstructions" that are recognisably not the images: constant -(frame id) / -(100 + traj)
+    rf = -torch.arange(data.obs.shape[0], dtype=torch.float16).view(-1, 1, 1, 1).expand_as(data.obs).clone()
+    rg = -(100 + torch.arange(data.goals.shape[0], dtype=torch.float16)).view(-1, 1, 1, 1).expand_as(data.goals).clone()
+    recon = _Reconstructions(rf, rg)
+    pb = PolicyBatch(traj=np.array([0, 1, 2, 0]), frame=np.array([0, 4, 8, 1]), goal_frame=np.array([TRAJ_GOAL, 5, TRAJ_GOAL, 2]),
+                     done=np.zeros(4, np.float32), relabelled=np.array([False, True, False, True]))
+    mask = np.array([True, True, False, False])
+    g = policy_goals(data, pb, recon, mask)
+    plain = data.goal_images(pb.traj, pb.goal_frame)
+    assert float(g[0].mean()) == -100.0 and float(g[1].mean()) == -5.0  # traj 0's goal, frame 5
+    assert torch.equal(g[2:], plain[2:])
+    assert torch.equal(policy_goals(data, pb), plain)
+
+
+def test_goal_reconstruction_training_reports_both_goal_kinds(tmp_path):
+    make_synthetic_dataset(tmp_path / "d", n_traj=3, T=3, seed=0)
+    cfg = TrainConfig(vae_epochs=1, skill_epochs=1, bc_epochs=1, batch_size=8, vae_batch_size=16, n_buffer_neg=16,
+                      n_random_neg=16, head_hidden=(32,), tensorboard=False, progress=False, goal_recon_p=0.5)
+    m = train_run(tmp_path / "d", tmp_path / "a", cfg)
+    for tool in ("rolling_pin", "spatula"):
+        assert np.isfinite(m[f"action_mse/{tool}"]) and np.isfinite(m[f"action_mse_recon_goal/{tool}"])
+    with pytest.raises(ValueError, match="goal_recon_p"):
+        TrainConfig(goal_recon_p=1.5)

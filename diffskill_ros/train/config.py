@@ -29,6 +29,10 @@ class TrainConfig:
             (reference script 2048; smaller default for CPU).
         n_random_neg: feasibility negatives from N(0, I) latent pairs per tool and step.
         latent_noise: std of the N(0, std^2) noise on cached latents (0.01).
+        goal_recon_p: probability that a policy's training goal is replaced by its VAE
+            reconstruction decode(encode(goal)) (not in the reference). At planning time the
+            policies see decoded subgoals, which are blurrier than the sharp goals of the demos;
+            training on both closes that gap. 0 trains on the demos' images only.
         w_action, w_done, w_feasibility, w_reward: loss weights (1, 1, 10, 1).
         head_hidden: feasibility / reward MLP sizes (reference 3 x 1024).
         policy_strides: strides of the policy's four 3 x 3 convs (reference 2, 1, 1, 1).
@@ -54,6 +58,7 @@ class TrainConfig:
     n_buffer_neg: int = 256
     n_random_neg: int = 256
     latent_noise: float = 0.01
+    goal_recon_p: float = 0.0
     w_action: float = 1.0
     w_done: float = 1.0
     w_feasibility: float = 10.0
@@ -76,8 +81,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_buffer_neg < 0 or self.n_random_neg < 0 or self.n_buffer_neg + self.n_random_neg == 0:
             raise ValueError("need n_buffer_neg + n_random_neg > 0 (both >= 0)")
-        if not 0.0 <= self.hindsight_p <= 1.0:
-            raise ValueError(f"hindsight_p must be in [0, 1], got {self.hindsight_p}")
+        for name in ("hindsight_p", "goal_recon_p"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.lr <= 0 or self.latent_noise < 0:
             raise ValueError(f"need lr > 0 and latent_noise >= 0, got {self.lr}, {self.latent_noise}")
         if not 0.0 <= self.val_fraction < 1.0:

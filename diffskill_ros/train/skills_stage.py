@@ -22,7 +22,7 @@ from diffskill_ros.train.config import TrainConfig
 from diffskill_ros.train.logs import RunLogger
 from diffskill_ros.train.prepared import PreparedData
 from diffskill_ros.train.sampling import (
-    PolicyBatch, feasibility_weights, sample_feasibility_batch, sample_frames, sample_policy_batch,
+    TRAJ_GOAL, PolicyBatch, feasibility_weights, sample_feasibility_batch, sample_frames, sample_policy_batch,
 )
 
 _VAL_N = 512
@@ -51,10 +51,47 @@ class _Latents:
         return z
 
 
-def policy_loss(models: SkillModels, data: PreparedData, tool: int, pb: PolicyBatch) -> tuple[torch.Tensor, torch.Tensor]:
-    """(action MSE over the tool's dims, done BCE) of one policy batch."""
+@torch.no_grad()
+def reconstruct(models: SkillModels, z: torch.Tensor, batch: int = 512) -> torch.Tensor:
+    """float16 VAE decodings (B, 4, H, W) of latents z (B, dimz)."""
+    models.vae.eval()
+    return torch.cat([models.vae.decode(z[i: i + batch]).half() for i in range(0, z.shape[0], batch)])
+
+
+@dataclass
+class _Reconstructions:
+    """decode(encode(.)) of every frame (F, 4, H, W) and goal image (N, 4, H, W), float16."""
+
+    frames: torch.Tensor
+    goals: torch.Tensor
+
+    def goal_images(self, traj: np.ndarray, goal_frame: np.ndarray) -> torch.Tensor:
+        """The reconstructions of :meth:`PreparedData.goal_images`'s goals."""
+        out = self.goals[torch.from_numpy(np.asarray(traj, np.int64))].float()
+        rel = np.flatnonzero(goal_frame != TRAJ_GOAL)
+        if rel.size:
+            out[torch.from_numpy(rel)] = self.frames[torch.from_numpy(goal_frame[rel])].float()
+        return out
+
+
+def policy_goals(data: PreparedData, pb: PolicyBatch, recon: _Reconstructions | None = None,
+                 use_recon: np.ndarray | None = None) -> torch.Tensor:
+    """Goal images (B, 4, H, W) of a policy batch; where ``use_recon`` (B,) is set, the goal's
+    VAE reconstruction instead of the image itself."""
+    goals = data.goal_images(pb.traj, pb.goal_frame)
+    if recon is not None and use_recon is not None and use_recon.any():
+        sel = np.flatnonzero(use_recon)
+        goals[torch.from_numpy(sel)] = recon.goal_images(pb.traj[sel], pb.goal_frame[sel])
+    return goals
+
+
+def policy_loss(models: SkillModels, data: PreparedData, tool: int, pb: PolicyBatch,
+                goals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(action MSE over the tool's dims, done BCE) of one policy batch (goals default: the
+    batch's goal images)."""
     lo, hi = models.config.action_slices[tool]
-    a_pred, done_logit = models.policies[tool](data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame))
+    goals = data.goal_images(pb.traj, pb.goal_frame) if goals is None else goals
+    a_pred, done_logit = models.policies[tool](data.frames(pb.frame), goals)
     target = data.actions[torch.from_numpy(pb.frame)][:, lo:hi]
     return F.mse_loss(a_pred, target), F.binary_cross_entropy_with_logits(done_logit, torch.from_numpy(pb.done))
 
@@ -70,17 +107,22 @@ class _Sampler:
     """Draws the stage-2 batches of one split."""
 
     def __init__(self, data: PreparedData, cfg: TrainConfig, split: str, rng: np.random.Generator,
-                 lat: _Latents, n: int) -> None:
-        self.data, self.cfg, self.rng, self.lat, self.n = data, cfg, rng, lat, n
+                 lat: _Latents, n: int, recon: _Reconstructions | None = None) -> None:
+        self.data, self.cfg, self.rng, self.lat, self.n, self.recon = data, cfg, rng, lat, n, recon
         self.tool_trajs = [data.tool_trajs(k, split) for k in range(data.ds.n_tools)]
         self.all_trajs = data.split_trajs(split)
         nb, nr = cfg.n_buffer_neg, cfg.n_random_neg
         self.weight = torch.from_numpy(feasibility_weights(n, nb, nr))
         self.label = torch.cat([torch.ones(n), torch.zeros(nb + nr)])
 
-    def policy(self, k: int, hindsight_p: float | None = None) -> PolicyBatch:
+    def policy(self, k: int, hindsight_p: float | None = None) -> tuple[PolicyBatch, torch.Tensor]:
+        """A policy batch of tool k and its goal images (reconstructed with goal_recon_p)."""
         p = self.cfg.hindsight_p if hindsight_p is None else hindsight_p
-        return sample_policy_batch(self.data.index, self.tool_trajs[k], self.n, self.rng, p, self.data.done_orig)
+        pb = sample_policy_batch(self.data.index, self.tool_trajs[k], self.n, self.rng, p, self.data.done_orig)
+        use_recon = None
+        if self.recon is not None:
+            use_recon = self.rng.random(self.n) < self.cfg.goal_recon_p
+        return pb, policy_goals(self.data, pb, self.recon, use_recon)
 
     def feasibility(self, k: int, noisy: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         fb = sample_feasibility_batch(self.data.index, self.tool_trajs[k], self.all_trajs, self.n,
@@ -99,7 +141,7 @@ class _Sampler:
 def _step_losses(models: SkillModels, data: PreparedData, s: _Sampler, batches: dict, cfg: TrainConfig) -> dict:
     out: dict[str, torch.Tensor] = {}
     for k in range(data.ds.n_tools):
-        la, ld = policy_loss(models, data, k, batches[f"pol{k}"])
+        la, ld = policy_loss(models, data, k, *batches[f"pol{k}"])
         z_t, z_g = batches[f"feas{k}"]
         out[f"action_{k}"], out[f"done_{k}"] = la, ld
         out[f"feas_{k}"] = feasibility_loss(models, k, z_t, z_g, s.label, s.weight)
@@ -119,11 +161,12 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
     gen = torch.Generator().manual_seed(cfg.seed + 3)
     zf, zg = cache_latents(models, data)
     lat = _Latents(zf, zg, cfg.latent_noise, gen)
+    recon = _Reconstructions(reconstruct(models, zf), reconstruct(models, zg)) if cfg.goal_recon_p > 0 else None
     K = data.ds.n_tools
-    train_s = _Sampler(data, cfg, "train", np.random.default_rng([cfg.seed, 3]), lat, cfg.batch_size)
+    train_s = _Sampler(data, cfg, "train", np.random.default_rng([cfg.seed, 3]), lat, cfg.batch_size, recon)
     val_gen = torch.Generator().manual_seed(cfg.seed + 4)
     val_lat = _Latents(zf, zg, 0.0, val_gen)
-    val_s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 4]), val_lat, _VAL_N)
+    val_s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 4]), val_lat, _VAL_N, recon)
     val_batches = {**{f"pol{k}": val_s.policy(k) for k in range(K)},
                    **{f"feas{k}": val_s.feasibility(k, noisy=False) for k in range(K)}, "reward": val_s.reward(False)}
     for m in models.vae.parameters():
@@ -170,25 +213,31 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
                         best_state[key] = state[key].detach().clone()
     models.load_state_dict(best_state)
     wall = time.perf_counter() - t0
-    out = evaluate_skills(models, data, lat, cfg)
+    out = evaluate_skills(models, data, lat, cfg, recon)
     out.update({"skills_wall_s": wall, "skills_samples_per_s": n_samples / max(wall, 1e-9)})
     return out
 
 
 @torch.no_grad()
-def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg: TrainConfig) -> dict[str, float]:
-    """Held-out metrics: per-tool action MSE / done accuracy (original goals), feasibility accuracy
-    on positives, buffer and random negatives, reward MSE in Sinkhorn units."""
+def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg: TrainConfig,
+                    recon: _Reconstructions | None = None) -> dict[str, float]:
+    """Held-out metrics: per-tool action MSE / done accuracy (original goals; with ``recon``, the
+    action MSE on reconstructed goals too), feasibility accuracy on positives, buffer and random
+    negatives, reward MSE in Sinkhorn units."""
     models.eval()
     noiseless = _Latents(lat.frames, lat.goals, 0.0, torch.Generator().manual_seed(cfg.seed + 5))
     s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 5]), noiseless, _VAL_N)
     out: dict[str, float] = {}
     names = data.ds.action_tools
     for k in range(data.ds.n_tools):
-        pb = s.policy(k, hindsight_p=0.0)
+        pb = sample_policy_batch(data.index, s.tool_trajs[k], _VAL_N, s.rng, 0.0, data.done_orig)
         lo, hi = models.config.action_slices[k]
+        target = data.actions[torch.from_numpy(pb.frame)][:, lo:hi]
         a, d = models.policies[k](data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame))
-        out[f"action_mse/{names[k]}"] = float(F.mse_loss(a, data.actions[torch.from_numpy(pb.frame)][:, lo:hi]))
+        out[f"action_mse/{names[k]}"] = float(F.mse_loss(a, target))
+        if recon is not None:
+            a_r, _ = models.policies[k](data.frames(pb.frame), recon.goal_images(pb.traj, pb.goal_frame))
+            out[f"action_mse_recon_goal/{names[k]}"] = float(F.mse_loss(a_r, target))
         out[f"done_acc/{names[k]}"] = float(((d > 0).float() == torch.from_numpy(pb.done)).float().mean())
         z_t, z_g = s.feasibility(k, noisy=False)
         p = models.feasibility[k](z_t, z_g)
