@@ -87,7 +87,10 @@ def svd3(F, V0, dt: ti.template()):
         (U, sig, V): rotations U, V and the 3-vector sig with F = U diag(sig) V^T (see the module
         docstring for the ordering and sign convention).
     """
-    tol2 = ti.static(1e-14 if dt == ti.f32 else 1e-31)  # squared relative off-diagonal tolerance
+    # Squared relative off-diagonal tolerance. f32: 1e-6 relative, about f32's rounding
+    # accumulated over a sweep (at 1e-7 the sweeps went on rotating rounding noise: the whole
+    # forward ran 4% slower; the decomposition tests pass at the same 2e-5); f64: 3e-16.
+    tol2 = ti.static(1e-12 if dt == ti.f32 else 1e-31)
     tiny = ti.static(1e-36 if dt == ti.f32 else 1e-100)  # ignore absolutely negligible entries
     B0 = F @ V0
     A = B0.transpose() @ B0
