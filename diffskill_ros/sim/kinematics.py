@@ -208,8 +208,14 @@ def tool_substep_poses(tool: ToolSpec, pos, quat, aux, action, substeps: int) ->
     """
     xp = array_namespace(pos, quat, aux, action)
     frac, scale, lo, hi, up, ez = _constants(tool, xp, pos.dtype, substeps)
-    a = action * scale  # per-step displacement, world units
     q0 = xp.broadcast_to(quat, (substeps + 1, 4))
+    if isinstance(action, np.ndarray) and not action.any():
+        # A resting tool (most tools, most steps: skills move one tool), without gradients:
+        # exactly what the formulas below give for a = 0, in a fifth of the time.
+        p = xp.broadcast_to(xp.minimum(xp.maximum(pos, lo), hi), (substeps + 1, 3))
+        x = xp.clip(aux, tool.gap[1], tool.gap[2]) if tool.motion == "gripper" else aux
+        return p, q0, xp.broadcast_to(x, (substeps + 1, 1))
+    a = action * scale  # per-step displacement, world units
     if tool.motion in ("rigid", "gripper"):
         p = xp.minimum(xp.maximum(pos + frac * a[:3], lo), hi)
         if a.shape[0] >= 6:

@@ -48,7 +48,11 @@ def test_numpy_and_torch_rigs_agree(task_name):
     rig = K.ToolRig(task, 15)
     rng = np.random.default_rng(1)
     st_np, st_t = rig.initial_states(numpy=True), rig.initial_states()
-    for a in rng.uniform(-1.0, 1.0, size=(25, task.action_dim)):
+    actions = rng.uniform(-1.0, 1.0, size=(25, task.action_dim))
+    for i, t in enumerate(task.actuated_tools):  # every tool also rests some steps (a fast path)
+        actions[3 + 5 * i: 6 + 5 * i, rig.slices[t.name]] = 0.0
+    actions[-2:] = 0.0
+    for a in actions:
         pos_n, quat_n, st_np = rig.step(st_np, a)
         with torch.no_grad():
             pos_t, quat_t, st_t = rig.step(st_t, torch.from_numpy(a))
