@@ -115,7 +115,6 @@ def test_solver_with_jacobi_svd_matches_ti_svd():
         env.step(a)
         ref.load(*state, frame=0)
         ref.advance(s.col_pos.to_numpy()[:, : s.K], s.col_quat.to_numpy()[:, : s.K])
-        # ti.svd's own float64 error (~1e-10, above) dominates the difference. In float32 the two
-        # decompositions' rounding (~1e-6) grows over 75 substeps to ~1e-4 of the state.
+        # ti.svd's own float64 error (~1e-10, above) dominates the difference.
         for got, want in zip(s.read_frame(s.HOME), ref.read_frame(ref.S)):
-            assert np.abs(got - want).max() < (1e-7 if REAL == ti.f64 else 1e-3) * max(1.0, np.abs(want).max())
+            assert np.abs(got - want).max() < (1e-7 if REAL == ti.f64 else 1e-4) * max(1.0, np.abs(want).max())
