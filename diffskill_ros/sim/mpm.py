@@ -573,12 +573,12 @@ class MPMSolver:
             if src != 0:
                 for p in range(n):
                     self._copy_at(src, 0, p)
-            self._box_serial(0, n)
             for s in range(self.S):
                 for p in range(n):
                     self._compute_F_tmp_at(s, p)
                     self._svd_at(s, p)
                     self._plasticity_stress_at(s, p)
+                self._box_serial(s, n)
                 self._clear_box(s)
                 for p in range(n):
                     self._p2g_at(s, p)
@@ -587,18 +587,8 @@ class MPMSolver:
                     for j in range(lo[1], hi[1]):
                         for k in range(lo[2], hi[2]):
                             self._grid_op_at(s, ti.Vector([i, j, k]))
-                # G2P also finds the next substep's node box (what _box_serial would compute from
-                # the new positions), saving a pass over the particles.
-                next_lo = ti.Vector(self._shape, ti.i32)
-                next_hi = ti.Vector([0, 0, 0])
                 for p in range(n):
                     self._g2p_at(s, p)
-                    base, _fx = self._stencil(self.x[s + 1, p])
-                    next_lo = ti.min(next_lo, base)
-                    next_hi = ti.max(next_hi, base + 3)
-                if s + 1 < self.S:
-                    self.box[s + 1, 0] = next_lo
-                    self.box[s + 1, 1] = ti.max(next_hi, next_lo)
             n_bad, vmax = 0, 0.0
             for p in range(n):
                 bad, speed = self._health_at(self.S, p)
