@@ -54,7 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--ni-every", type=int, default=d.ni_every, help="metric every n steps (default 10)")
     ap.add_argument("--no-figure", action="store_true", help="skip the plan figures")
     ap.add_argument("--no-video", action="store_true", help="skip the MP4s")
-    ap.add_argument("--oracle-iterations", type=int, default=None, help="trajopt_oracle Adam iterations")
+    ap.add_argument("--oracle-preset", default=d.oracle_preset, choices=("fast", "reference"),
+                    help=f"trajopt_oracle settings (default {d.oracle_preset}: the demo generator's; reference: "
+                         f"the original's, ~1 h per episode on a 2-core CPU)")
+    ap.add_argument("--oracle-iterations", type=int, default=None,
+                    help="trajopt_oracle Adam iterations (default: the preset's)")
     ap.add_argument("--rl-run", default=None, help="sac/td3 run directory (default <models>/<method>)")
     return ap
 
@@ -66,7 +70,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         models=a.models, out=a.out, through_ros=a.through_ros,
         planner=PlannerConfig(horizon=a.horizon, n_seeds=a.seeds, iterations=a.iterations, lr=a.lr, dtype=a.dtype),
         executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps), threads=a.threads,
-        ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_iterations=a.oracle_iterations,
+        ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_preset=a.oracle_preset, oracle_iterations=a.oracle_iterations,
         rl_run=a.rl_run)
 
 

@@ -51,7 +51,10 @@ class EvalConfig:
         figure: write the plan figure per episode.
         video: write the MP4 per episode.
         fps: video frame rate.
-        oracle_iterations: trajopt_oracle Adam iterations (None = its reference budget).
+        oracle_preset: trajopt_oracle settings: 'fast' (default: the demonstration generator's
+            preset, ~1-2 min per episode on this CPU) or 'reference' (the original's 200
+            iterations on the full 500-point x 50-step shape term: ~1 h per episode here).
+        oracle_iterations: trajopt_oracle Adam iterations (None = the preset's).
         rl_run: sac/td3 run directory (default ``<models>/<method>``).
     """
 
@@ -73,6 +76,7 @@ class EvalConfig:
     figure: bool = True
     video: bool = True
     fps: int = 10
+    oracle_preset: str = "fast"
     oracle_iterations: int | None = None
     rl_run: str | None = None
 
@@ -83,6 +87,9 @@ class EvalConfig:
             raise ValueError(f"need configs, threads, ni_every, fps >= 1; got {self}")
         if self.start < 0:
             raise ValueError(f"start must be >= 0, got {self.start}")
+        from diffskill_ros.trajopt.config import PRESETS
+        if self.oracle_preset not in PRESETS:
+            raise ValueError(f"oracle_preset must be one of {list(PRESETS)}, got {self.oracle_preset!r}")
         if self.through_ros and self.method != "diffskill":
             raise ValueError("--through-ros runs the DiffSkill planner and policy nodes: method must be 'diffskill'")
 

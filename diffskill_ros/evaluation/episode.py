@@ -166,7 +166,10 @@ class EpisodeRunner:
             raise RuntimeError(f"trajopt_oracle needs diffskill_ros.trajopt.trajopt_oracle ({exc})") from exc
         env = self.env
         start = Frame(*env.render(), env.particles(), -1, "start")
-        actions, oracle_ni = trajopt_oracle(env, configuration, self.cfg.oracle_iterations)
+        from diffskill_ros.trajopt.config import preset
+        n = self.cfg.oracle_iterations
+        budget = preset(self.cfg.oracle_preset, self.task, **({} if n is None else {"iterations": int(n)}))
+        actions, oracle_ni = trajopt_oracle(env, configuration, budget)
         end = Frame(*env.render(), env.particles(), 0, "act")
         return [start, end], {"oracle_own_ni": float(oracle_ni), "oracle_steps": int(len(actions))}
 

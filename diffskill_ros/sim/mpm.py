@@ -27,8 +27,33 @@ import taichi as ti
 
 from diffskill_ros.config import PhysicsConfig, Resolution
 from diffskill_ros.sim.backend import init_taichi, real_dtype
-from diffskill_ros.sim.sdf import BOX, KNIFE, bounding_radius, quat_rotate, quat_rotate_inv, sdf_normal_static
+from diffskill_ros.sim.sdf import (BOX, KNIFE, bounding_radius, quat_rotate, quat_rotate_inv, sdf_normal_jac_static,
+                                  sdf_normal_static)
 from diffskill_ros.sim.svd3 import svd3
+
+
+
+@ti.func
+def _rot_vjp_u(w, u, v, g):
+    """Adjoint of r = v + 2w (u x v) + 2 u x (u x v) (quat_rotate with q = (w, u)): (g_w, g_u, g_v)."""
+    g_w = 2.0 * g.dot(u.cross(v))
+    g_u = 2.0 * w * v.cross(g) + 2.0 * (g * u.dot(v) + v * g.dot(u) - 2.0 * u * g.dot(v))
+    g_v = g + 2.0 * w * g.cross(u) + 2.0 * (u * g.dot(u) - g * u.dot(u))
+    return g_w, g_u, g_v
+
+
+@ti.func
+def _rot_vjp(q, v, g):
+    """Adjoint of quat_rotate(q, v) for cotangent g: (dL/dq (4), dL/dv (3)); q need not be unit."""
+    g_w, g_u, g_v = _rot_vjp_u(q[0], ti.Vector([q[1], q[2], q[3]]), v, g)
+    return ti.Vector([g_w, g_u[0], g_u[1], g_u[2]]), g_v
+
+
+@ti.func
+def _rot_inv_vjp(q, v, g):
+    """Adjoint of quat_rotate_inv(q, v) (quat_rotate with u -> -u)."""
+    g_w, g_u, g_v = _rot_vjp_u(q[0], -ti.Vector([q[1], q[2], q[3]]), v, g)
+    return ti.Vector([g_w, -g_u[0], -g_u[1], -g_u[2]]), g_v
 
 
 class SimulationDiverged(RuntimeError):
@@ -813,6 +838,171 @@ class MPMSolver:
         self.C.grad[s, p] += self._p_mass * gA + self._dt * gF_tmp @ self.F[s, p].transpose()
         self.F.grad[s, p] += (ti.Matrix.identity(self.real, 3) + self._dt * C).transpose() @ gF_tmp
 
+    @ti.func
+    def _collide_vjp(self, s, c: ti.template(), xw, v, grad_m, g_out):
+        """Adjoint of :meth:`_collide` for collider c at node xw: returns dL/dv for dL/d(out) = g_out.
+
+        Adds the pose gradients (positions and quaternions at substeps s and s+1) into
+        ``col_pos.grad`` / ``col_quat.grad``. Replays the forward with the same branches, so it is
+        the exact derivative of the piecewise-smooth forward (what Taichi's autodiff gave).
+        """
+        kind = ti.static(self.colliders[c].kind)
+        size = ti.static(self.colliders[c].size)
+        mu = ti.static(self.colliders[c].friction)
+        pos1 = self.col_pos[s + 1, c]
+        q1 = self.col_quat[s + 1, c]
+        near_r = ti.static(bounding_radius(kind, size) + self._contact_reach + 1e-6)
+        phi = 1.0
+        n_local = ti.Vector([0.0, 0.0, 1.0])
+        H = ti.Matrix([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+        rel = xw - pos1
+        if rel.norm_sqr() < near_r * near_r:
+            phi, n_local, H = sdf_normal_jac_static(kind, size, quat_rotate_inv(q1, rel))
+        influence = ti.min(ti.exp(-phi * self._softness), 1.0)
+        active = 0
+        if phi <= 0:
+            active = 1
+        if ti.static(self._softness > 0):
+            if influence > 0.1:
+                active = 1
+        g_v = g_out
+        if active:
+            pos0 = self.col_pos[s, c]
+            q0 = self.col_quat[s, c]
+            rel0 = xw - pos0
+            local = quat_rotate_inv(q0, rel0)
+            vc = (quat_rotate(q1, local) + pos1 - xw) / self._dt
+            nrm = quat_rotate(q1, n_local)
+            sf = 1.0
+            if ti.static(kind == BOX):
+                if nrm.dot(grad_m) < 0:
+                    sf = -1.0
+            nrm = sf * nrm
+            vr = v - vc
+            vn = vr.dot(nrm)
+            vt0 = vr - ti.min(vn, 0.0) * nrm
+            vt = vt0
+            a = 1.0
+            scale = 1.0
+            if vn < 0:
+                a = vt0.norm(1e-20)
+                scale = ti.max(0.0, a + mu * vn) / a
+                vt = vt0 * scale
+            k_push = ti.static(self.physics.penetration_correction if kind == KNIFE else 0.0)
+            depth = ti.max(-phi, 0.0)
+            push = k_push * ti.min(depth, self._dx) / self._dt
+            # out = vc + (1 - influence) vr + influence vt + push nrm, backwards.
+            g_vc = g_out
+            g_vr = (1.0 - influence) * g_out
+            g_vt = influence * g_out
+            g_infl = g_out.dot(vt - vr)
+            g_push = g_out.dot(nrm)
+            g_nrm = push * g_out
+            g_vn = 0.0
+            g_vt0 = g_vt
+            if vn < 0:
+                g_vt0 = scale * g_vt
+                if a + mu * vn > 0:
+                    # scale = 1 + mu vn / |vt0|
+                    g_scale = g_vt.dot(vt0)
+                    g_vt0 += (-g_scale * mu * vn / (a * a * a)) * vt0
+                    g_vn += g_scale * mu / a
+                # vt0 = vr - vn nrm
+                g_vn -= g_vt0.dot(nrm)
+                g_nrm -= vn * g_vt0
+            g_vr += g_vt0 + g_vn * nrm
+            g_nrm += g_vn * vr
+            g_v = g_vr
+            g_vc -= g_vr
+            g_phi = 0.0
+            if ti.static(self._softness > 0):
+                if phi > 0:  # influence = min(exp(-softness phi), 1)
+                    g_phi -= g_infl * self._softness * influence
+            if ti.static(k_push > 0):
+                if depth > 0 and depth < self._dx:
+                    g_phi -= g_push * k_push / self._dt
+            # nrm = sf R(q1) n_local; vc = (R(q1) R(q0)^T (xw - pos0) + pos1 - xw) / dt;
+            # (phi, n_local) = sdf(R(q1)^T (xw - pos1)), with d phi / dp = n_local.
+            gq1, g_nl = _rot_vjp(q1, n_local, sf * g_nrm)
+            g_w1 = g_vc / self._dt
+            gq1b, g_local = _rot_vjp(q1, local, g_w1)
+            gq0, g_rel0 = _rot_inv_vjp(q0, rel0, g_local)
+            gq1c, g_rel = _rot_inv_vjp(q1, rel, g_phi * n_local + H.transpose() @ g_nl)
+            self.col_pos.grad[s, c] += -g_rel0
+            self.col_pos.grad[s + 1, c] += g_w1 - g_rel
+            self.col_quat.grad[s, c] += gq0
+            self.col_quat.grad[s + 1, c] += gq1 + gq1b + gq1c
+        return g_v
+
+    @ti.func
+    def _grid_op_grad_at(self, s, I):
+        """Adjoint of :meth:`_grid_op_at`: grid_v.grad[s, I] -> grid_mv.grad, grid_m.grad, collider grads.
+
+        Hand-written (it was Taichi autodiff): the autodiff kernel cost ~10x its forward and a
+        large part of the backward compile. The contact normal's mass-gradient flip is a
+        branch (no gradient), as in the forward.
+        """
+        m = self.grid_m[s, I]
+        g = self.grid_v.grad[s, I]
+        if m > 1e-12 and g.norm_sqr() > 0:  # nothing flows back from a zero cotangent
+            mv = self.grid_mv[s, I]
+            v = mv / m + self._dt * ti.Vector(self._gravity)
+            xw = ti.Vector(self._origin) + ti.cast(I, self.real) * self._dx
+            grad_m = ti.Vector([self._mass_diff(s, I, 0), self._mass_diff(s, I, 1), self._mass_diff(s, I, 2)])
+            # Forward replay, keeping each collider's input velocity (row c).
+            vin = ti.Matrix.zero(self.real, max(1, self.K), 3)
+            for c in ti.static(range(self.K)):
+                for d in ti.static(range(3)):
+                    vin[c, d] = v[d]
+                v = self._collide(s, c, xw, v, grad_m)
+            vf = v  # floor input
+            floor_on = xw[1] < self._floor and v[1] < 0
+            if floor_on:
+                if ti.static(self._ground_mu >= 10.0):
+                    v = ti.Vector([0.0, 0.0, 0.0])
+                else:
+                    vt = ti.Vector([v[0], 0.0, v[2]])
+                    vt_norm = vt.norm(1e-20)
+                    v = vt * (ti.max(0.0, vt_norm + self._ground_mu * v[1]) / vt_norm)
+            # Walls zero a component (constant): no gradient through it.
+            for d in ti.static((0, 2)):
+                if xw[d] < self._origin[d] + self._margin and v[d] < 0:
+                    v[d] = 0.0
+                    g[d] = 0.0
+                if xw[d] > self._hi[d] - self._margin and v[d] > 0:
+                    v[d] = 0.0
+                    g[d] = 0.0
+            if xw[1] > self._hi[1] - self._margin and v[1] > 0:
+                g[1] = 0.0
+            if floor_on:
+                if ti.static(self._ground_mu >= 10.0):
+                    g = ti.Vector([0.0, 0.0, 0.0])
+                else:
+                    vt = ti.Vector([vf[0], 0.0, vf[2]])
+                    a = vt.norm(1e-20)
+                    if a + self._ground_mu * vf[1] > 0:
+                        scale = (a + self._ground_mu * vf[1]) / a  # out = vt scale
+                        g_scale = g.dot(vt)
+                        g_vt = scale * g - (g_scale * self._ground_mu * vf[1] / (a * a * a)) * vt
+                        g = ti.Vector([g_vt[0], g_scale * self._ground_mu / a, g_vt[2]])
+                    else:
+                        g = ti.Vector([0.0, 0.0, 0.0])
+            for cc in ti.static(range(self.K)):
+                c = ti.static(self.K - 1 - cc)
+                g = self._collide_vjp(s, c, xw, ti.Vector([vin[c, 0], vin[c, 1], vin[c, 2]]), grad_m, g)
+            # v = mv / m + dt gravity
+            self.grid_mv.grad[s, I] += g / m
+            self.grid_m.grad[s, I] -= g.dot(mv) / (m * m)
+
+    @ti.kernel
+    def grid_grad(self, s: ti.i32):
+        """Adjoint of :meth:`grid_op` over substep s's node box (the hand-written one)."""
+        ti.loop_config(serialize=self._serial)
+        for i in range(self.box[s, 0][0], self.box[s, 1][0]):
+            for j in range(self.box[s, 0][1], self.box[s, 1][1]):
+                for k in range(self.box[s, 0][2], self.box[s, 1][2]):
+                    self._grid_op_grad_at(s, ti.Vector([i, j, k]))
+
     @ti.kernel
     def particle_grad(self, s: ti.i32, n: ti.i32):
         """Adjoints of p2g and of the pointwise phases of substep s (if s < S), then of g2p of s-1.
@@ -871,5 +1061,5 @@ class MPMSolver:
         n = self.n
         self.particle_grad(self.S, n)
         for s in reversed(range(self.S)):
-            self.grid_op.grad(s)
+            self.grid_grad(s)
             self.particle_grad(s, n)

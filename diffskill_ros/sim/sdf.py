@@ -183,3 +183,67 @@ def sdf_normal_static(kind: ti.template(), size: ti.template(), p):
         if dw > db:
             n = ti.Vector([_sgn(p[0]) * ca, -sa, 0.0])
     return d, n
+
+
+# ---------------------------------------------------------------- normal Jacobians (hand-written adjoint)
+# The grid update's hand-written adjoint (mpm.py, _collide_vjp) needs d(normal)/d(local point).
+# The SDFs' gradients are their normals (``sdf_normal_static``), so these return (SDF, normal,
+# Jacobian H = dn/dp); the branches are exactly those of ``sdf_normal_static``.
+
+@ti.func
+def _box_sdf_normal_jac(p, h):
+    q = ti.abs(p) - h
+    qmax = ti.max(q[0], ti.max(q[1], q[2]))
+    outside = ti.max(q, 0.0)
+    L = outside.norm(1e-20)
+    d = L + ti.min(qmax, 0.0)
+    n = ti.Vector([0.0, 0.0, 0.0])
+    H = ti.Matrix([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    if qmax > 0:
+        sg = ti.Vector([_sgn(p[0]), _sgn(p[1]), _sgn(p[2])])
+        u = outside / L
+        n = sg * u
+        # n_i = s_i o_i / |o| with o = max(|p| - h, 0): H_ij = s_i s_j D_j (delta_ij - u_i u_j) / |o|,
+        # D_j = [q_j > 0] (u_j = 0 where D_j = 0, so only the diagonal needs the mask).
+        D = ti.Vector([ti.select(q[0] > 0, 1.0, 0.0), ti.select(q[1] > 0, 1.0, 0.0), ti.select(q[2] > 0, 1.0, 0.0)])
+        diag = ti.Matrix([[D[0], 0.0, 0.0], [0.0, D[1], 0.0], [0.0, 0.0, D[2]]])
+        H = (diag - u.outer_product(u)) * sg.outer_product(sg) / L
+    elif q[0] >= q[1] and q[0] >= q[2]:
+        n[0] = _sgn(p[0])
+    elif q[1] >= q[2]:
+        n[1] = _sgn(p[1])
+    else:
+        n[2] = _sgn(p[2])
+    return d, n, H
+
+
+@ti.func
+def sdf_normal_jac_static(kind: ti.template(), size: ti.template(), p):
+    """(SDF, outward unit normal, normal Jacobian dn/dp (3x3)) at local point p; see sdf_normal_static."""
+    d = 0.0
+    n = ti.Vector([0.0, 0.0, 0.0])
+    H = ti.Matrix([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    if ti.static(kind == BOX):
+        d, n, H = _box_sdf_normal_jac(p, ti.Vector([size[0], size[1], size[2]]))
+    elif ti.static(kind == CAPSULE):
+        z = ti.min(ti.max(p[2], -size[0]), size[0])
+        r = p - ti.Vector([0.0, 0.0, z])
+        rl = r.norm(1e-20)
+        d = rl - size[1]
+        n = r / rl
+        # r = p - (0, 0, clamp(p_z)): dr/dp = diag(1, 1, [p_z clamped]).
+        dz = ti.select(p[2] > -size[0] and p[2] < size[0], 0.0, 1.0)
+        Dz = ti.Matrix([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, dz]])
+        eye = ti.Matrix([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        H = (eye - n.outer_product(n)) @ Dz / rl
+    else:
+        db, nb, Hb = _box_sdf_normal_jac(p, ti.Vector([size[0], size[1], size[2]]))
+        ca, sa = ti.static(math.cos(size[3]), math.sin(size[3]))
+        dw = ti.abs(p[0]) * ca - (p[1] + size[1]) * sa
+        d = ti.max(db, dw)
+        n = nb
+        H = Hb
+        if dw > db:
+            n = ti.Vector([_sgn(p[0]) * ca, -sa, 0.0])
+            H = ti.Matrix([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    return d, n, H

@@ -1,6 +1,6 @@
 """The trajectory-optimisation oracle baseline (reference section 6: 'TrajOpt', tool_combo_id 2).
 
-All tools at once, from the full simulator state, one horizon, the same optimiser and budget as
+All tools at once, from the full simulator state, one horizon, the same optimiser as
 the demonstration generator. For the evaluation harness.
 """
 
