@@ -8,11 +8,13 @@ memory O(T), not O(T x S).
 Per substep (forward):  F_tmp -> SVD -> plasticity + stress -> P2G -> grid update (gravity,
 tool contact, floor, walls) -> G2P + advection.
 
-Gradients: Taichi autodiff for the grid update; hand-written adjoints for the 27-node stencils
-(P2G, G2P) and the per-particle phases (F_tmp, SVD, plasticity/stress). Unrolled stencils under
-Taichi autodiff take minutes to compile, and runtime-loop stencils give wrong gradients in
-Taichi 1.7.4; our adjoints are gathers (no atomics) except G2P's grid scatter. The backward runs
-two kernels per substep (see :meth:`MPMSolver.run_grad`).
+Gradients: hand-written adjoints of every phase: the 27-node stencils (P2G, G2P), the
+per-particle phases (F_tmp, SVD, plasticity/stress) and the grid update (tool contact, floor,
+walls). Unrolled stencils under Taichi autodiff take minutes to compile, runtime-loop stencils
+give wrong gradients in Taichi 1.7.4, and the grid update's autodiff ran ~10x its forward; our
+adjoints are gathers (no atomics) except G2P's grid scatter and the collider pose gradients.
+Taichi's autodiff of ``grid_op`` stays the reference in tests/sim/test_grid_adjoint.py. The
+backward runs two kernels per substep (see :meth:`MPMSolver.run_grad`).
 
 Units: metres, seconds, simulator frame (y up). ``p_mass = density * p_vol``.
 """
@@ -996,7 +998,7 @@ class MPMSolver:
 
     @ti.kernel
     def grid_grad(self, s: ti.i32):
-        """Adjoint of :meth:`grid_op` over substep s's node box (the hand-written one)."""
+        """Adjoint of :meth:`grid_op` over substep s's node box (hand-written, see _grid_op_grad_at)."""
         ti.loop_config(serialize=self._serial)
         for i in range(self.box[s, 0][0], self.box[s, 1][0]):
             for j in range(self.box[s, 0][1], self.box[s, 1][1]):
@@ -1055,8 +1057,11 @@ class MPMSolver:
     def run_grad(self) -> None:
         """Backward of a whole action step: grads at frame S -> grads at frame 0 and collider poses.
 
-        Two launches per substep: the grid update's adjoint, then all particle adjoints (see
-        :meth:`particle_grad`).
+        Two launches per substep: the grid update's adjoint, then all particle adjoints. Fewer
+        launches compile slower: LLVM's cost grows faster than linearly with a kernel's size.
+        Measured on LiftSpread (cpu profile, cold cache): these two kernels 25 + 72 s; both loops
+        in one kernel per substep 180 s; the whole step in one kernel 238 s, to save ~0.5-0.9 ms
+        of launches per step.
         """
         n = self.n
         self.particle_grad(self.S, n)
