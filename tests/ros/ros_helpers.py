@@ -230,5 +230,7 @@ def sim_cmd(*params: str, ns: str | None = None) -> list[str]:
 
 #: sim_node's log line once it publishes (after the kernels compiled).
 SIM_READY = r"sim_node ready"
-#: Start-up budget of a sim_node (Taichi compiles its kernels on the first start).
-SIM_START_TIMEOUT = 120.0
+#: Start-up budget of a sim_node (Taichi compiles its kernels on the first start). Cold compiles
+#: differ ~4x between machines of the CI's kind: a LiftSpread/tiny sim_node took 127 s to get
+#: ready on one (2026-12-16, CI running beside it), ~30 s on another.
+SIM_START_TIMEOUT = 300.0
