@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from ros_helpers import SIM_START_TIMEOUT  # noqa: E402
 from test_evaluate import tiny_config, train_tiny_models  # noqa: E402
 
 from diffskill_ros.evaluation.episode import EpisodeRunner, score_frames  # noqa: E402
@@ -29,7 +30,8 @@ def test_ros_lockstep_matches_in_process(ros_domain, tmp_path):
     conf = make_configuration(task, cfg.split, 0, cfg.seed, profile=cfg.profile)
     local = EpisodeRunner(cfg, task, DoughEnv(task, cfg.profile), load_skill_models(models_dir)).run(conf)
 
-    frames, plan, subgoals, goal, _ = run_episode(cfg, 0, timeout=240.0, domain=ros_domain)
+    # Each wait (node start-up, execution) may last as long as a sim_node's cold compile.
+    frames, plan, subgoals, goal, _ = run_episode(cfg, 0, timeout=max(240.0, SIM_START_TIMEOUT), domain=ros_domain)
     ni, final = score_frames(task, conf, frames, cfg)
 
     assert plan["skills"] == local.plan["skills"] and plan["plan_id"] == 1
