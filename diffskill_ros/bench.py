@@ -5,6 +5,8 @@ Each capability has one benchmark that prints its figures (and one JSON line wit
 - ``sim``: forward ms per action step, ns per particle-substep forward (env.step, and the MPM
   kernel alone) and backward, render ms per frame, forward+backward seconds of a 50-step horizon,
   peak memory, kernel compile times (cold in a fresh cache, and cached), per task at the CPU profile.
+  Rollout times are the best of ``--repeats`` runs; ``cpu_reference_ms`` (a fixed pure-Python
+  loop) puts figures from different machines on one scale.
 - ``render``, ``trajopt``, ``train``, ``gym``, ``ros``, ``planner``, ``policy``: delegate to the
   owning package's bench function (each reports its own figures).
 """
@@ -62,9 +64,23 @@ def _measure_compile(task_name: str, profile: str) -> dict[str, float]:
     return out
 
 
+def cpu_reference_ms(repeats: int = 5) -> float:
+    """Single-thread speed of this machine: the fastest of ``repeats`` runs of ``sum(range(2e6))``, ms.
+
+    Printed beside every timing so that figures from different machines (or one shared machine
+    at different moments: 2-4x apart here) can be compared: divide by it.
+    """
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        sum(range(2_000_000))
+        best = min(best, time.perf_counter() - t)
+    return best * 1e3
+
+
 def bench_sim(task_name: str = "LiftSpread", profile: str = "cpu", steps: int = 20, horizon: int = 50,
-              compile_times: bool = True) -> dict[str, Any]:
-    """Simulator figures for one task (see module docstring)."""
+              compile_times: bool = True, repeats: int = 3) -> dict[str, Any]:
+    """Simulator figures for one task (see module docstring); rollout times are the best of ``repeats``."""
     import taichi as ti
     import torch
 
@@ -104,28 +120,36 @@ def bench_sim(task_name: str = "LiftSpread", profile: str = "cpu", steps: int = 
         env.render()
     render_ms = (time.perf_counter() - t) / 20 * 1e3
 
-    env.reset(cfg)
     a = torch.tensor(actions, dtype=torch.float64, requires_grad=True)
+    env.reset(cfg)
     states, _ = env.rollout(a[:2])  # warm up the backward kernels
     states[-1].x.sum().backward()
     rss0 = _peak_rss_mb()
-    t = time.perf_counter()
-    states, _ = env.rollout(a)
-    t_fwd = time.perf_counter() - t
-    loss = sum(s.x[:, 1].mean() for s in states[1:])
-    t = time.perf_counter()
-    loss.backward()
-    t_bwd = time.perf_counter() - t
+    # The fastest of `repeats` rollouts: shared machines vary by tens of percent from one
+    # minute to the next, and the minimum is the least disturbed run.
+    fwds, bwds = [], []
+    for _ in range(repeats):
+        env.reset(cfg)
+        a.grad = None
+        t = time.perf_counter()
+        states, _ = env.rollout(a)
+        fwds.append(time.perf_counter() - t)
+        loss = sum(s.x[:, 1].mean() for s in states[1:])
+        t = time.perf_counter()
+        loss.backward()
+        bwds.append(time.perf_counter() - t)
+    t_fwd, t_bwd = min(fwds), min(bwds)
     tape_mb = sum(sum(v.numel() * v.element_size() for v in (s.x, s.v, s.C, s.F)) for s in states) / 2**20
     out = {
-        "task": task_name, "profile": profile, "particles": n, "substeps": S,
+        "task": task_name, "profile": profile, "cpu_reference_ms": cpu_reference_ms(),
+        "particles": n, "substeps": S,
         "grid": list(env.res.grid_shape), "dx": env.res.dx, "dt": env.res.dt,
         "forward_ms_per_step": fwd_step * 1e3,
         "forward_ns_per_particle_substep": fwd_step / (n * S) * 1e9,
         "forward_kernel_ns_per_particle_substep": kernel_step / (n * S) * 1e9,
         "backward_ns_per_particle_substep": t_bwd / horizon / (n * S) * 1e9,
         "backward_over_forward": t_bwd / t_fwd,
-        "horizon": horizon, "rollout_forward_s": t_fwd, "rollout_backward_s": t_bwd,
+        "horizon": horizon, "rollout_repeats": repeats, "rollout_forward_s": t_fwd, "rollout_backward_s": t_bwd,
         "rollout_forward_backward_s": t_fwd + t_bwd,
         "render_ms_per_frame": render_ms,
         "tape_checkpoints_mb": tape_mb, "peak_rss_mb": max(rss0, _peak_rss_mb()),
@@ -148,7 +172,7 @@ def _delegate(module: str, fn: str, **kwargs) -> dict[str, Any]:
 
 
 BENCHES: dict[str, Callable[[argparse.Namespace], Any]] = {
-    "sim": lambda a: [bench_sim(t, a.profile, compile_times=not a.no_compile) for t in a.tasks],
+    "sim": lambda a: [bench_sim(t, a.profile, compile_times=not a.no_compile, repeats=a.repeats) for t in a.tasks],
     "render": lambda a: _delegate("diffskill_ros.render.renderer", "bench_render"),
     "trajopt": lambda a: [_delegate("diffskill_ros.trajopt.bench", "bench_trajopt", task=t, profile=a.profile)
                           for t in a.tasks],
@@ -175,8 +199,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", default="LiftSpread", help="task name, or 'all' (sim, trajopt)")
     ap.add_argument("--profile", default="cpu", help="simulation profile (sim)")
     ap.add_argument("--no-compile", action="store_true", help="skip the cold/cached compile measurement (sim)")
+    ap.add_argument("--repeats", type=int, default=3, help="50-step rollouts timed, the best reported (sim)")
     ap.add_argument("--json", action="store_true", help="also print one JSON line")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error("--repeats must be >= 1")
     from diffskill_ros.tasks import TASK_NAMES
     args.tasks = list(TASK_NAMES) if args.task == "all" else [args.task]
     result = BENCHES[args.name](args)

@@ -29,6 +29,7 @@ import taichi as ti
 
 from diffskill_ros.config import PhysicsConfig, Resolution
 from diffskill_ros.sim.backend import init_taichi, real_dtype
+from diffskill_ros.sim.fast_launch import FastLaunch
 from diffskill_ros.sim.sdf import (BOX, KNIFE, bounding_radius, quat_rotate, quat_rotate_inv, sdf_normal_jac_static,
                                   sdf_normal_static)
 from diffskill_ros.sim.svd3 import svd3
@@ -56,6 +57,23 @@ def _rot_inv_vjp(q, v, g):
     """Adjoint of quat_rotate_inv(q, v) (quat_rotate with u -> -u)."""
     g_w, g_u, g_v = _rot_vjp_u(q[0], -ti.Vector([q[1], q[2], q[3]]), v, g)
     return ti.Vector([g_w, -g_u[0], -g_u[1], -g_u[2]]), g_v
+
+
+@dataclass
+class _Launchers:
+    """The solver's per-step kernels, each a :class:`FastLaunch` (see ``MPMSolver.__init__``)."""
+
+    get_state: FastLaunch
+    put_state: FastLaunch
+    get_grad: FastLaunch
+    put_grad: FastLaunch
+    collider_grads: FastLaunch
+    advance: FastLaunch
+    copy: FastLaunch
+    zero_grads: FastLaunch
+    grid_grad: FastLaunch
+    particle_grad: FastLaunch
+    phases: list
 
 
 class SimulationDiverged(RuntimeError):
@@ -165,6 +183,19 @@ class MPMSolver:
             self.col_kind[i] = c.kind
             self.col_size[i] = c.size
             self.col_mu[i] = c.friction
+        self._npdt = np.float64 if real == ti.f64 else np.float32
+        # Every kernel the per-step paths launch, through FastLaunch (sim/fast_launch.py): Taichi's
+        # Python side costs more per launch than most of these kernels' work.
+        fl = FastLaunch
+        self._launch = _Launchers(
+            get_state=fl(self._fields_to_arrays, self.x, self.v, self.C, self.F),
+            put_state=fl(self._arrays_to_fields, self.x, self.v, self.C, self.F),
+            get_grad=fl(self._fields_to_arrays, self.x.grad, self.v.grad, self.C.grad, self.F.grad),
+            put_grad=fl(self._arrays_to_fields, self.x.grad, self.v.grad, self.C.grad, self.F.grad),
+            collider_grads=fl(self._collider_grads_to), advance=fl(self._advance_fused), copy=fl(self.copy_frame),
+            zero_grads=fl(self._zero_grads), grid_grad=fl(self.grid_grad), particle_grad=fl(self.particle_grad),
+            phases=[fl(getattr(self, k)) for k in ("compute_F_tmp", "svd", "plasticity_stress", "clear_grid",
+                                                  "compute_box", "p2g", "grid_op", "g2p")])
 
     # ------------------------------------------------------------------ host I/O
 
@@ -179,14 +210,14 @@ class MPMSolver:
         full = lambda a, shape: np.ascontiguousarray(np.concatenate([a, np.zeros((self.capacity - n,) + shape)]).astype(npdt))  # noqa: E731
         eye = np.broadcast_to(np.eye(3), (n, 3, 3))
         # The whole capacity: unused slots get zeros (never read, but never stale NaN either).
-        self._arrays_to_fields(frame, self.capacity, *self._state(), full(x, (3,)),
+        self._arrays_to_fields(*self._state(), frame, self.capacity, full(x, (3,)),
                                full(np.zeros((n, 3)) if v is None else v, (3,)),
                                full(np.zeros((n, 3, 3)) if C is None else C, (3, 3)),
                                full(eye if F is None else F, (3, 3)))
 
     @ti.kernel
-    def _fields_to_arrays(self, f: ti.i32, n: ti.i32, X: ti.template(), V: ti.template(), Cf: ti.template(),
-                          Ff: ti.template(), x: ti.types.ndarray(), v: ti.types.ndarray(),
+    def _fields_to_arrays(self, X: ti.template(), V: ti.template(), Cf: ti.template(), Ff: ti.template(),
+                          f: ti.i32, n: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(),
                           C: ti.types.ndarray(), F: ti.types.ndarray()):
         # X..Ff are the state fields (self.x, ...) or their gradients (self.x.grad, ...).
         ti.loop_config(serialize=self._serial)
@@ -199,8 +230,8 @@ class MPMSolver:
                     F[p, i, j] = Ff[f, p][i, j]
 
     @ti.kernel
-    def _arrays_to_fields(self, f: ti.i32, n: ti.i32, X: ti.template(), V: ti.template(), Cf: ti.template(),
-                          Ff: ti.template(), x: ti.types.ndarray(), v: ti.types.ndarray(),
+    def _arrays_to_fields(self, X: ti.template(), V: ti.template(), Cf: ti.template(), Ff: ti.template(),
+                          f: ti.i32, n: ti.i32, x: ti.types.ndarray(), v: ti.types.ndarray(),
                           C: ti.types.ndarray(), F: ti.types.ndarray()):
         ti.loop_config(serialize=self._serial)
         for p in range(n):
@@ -218,35 +249,39 @@ class MPMSolver:
         return self.x.grad, self.v.grad, self.C.grad, self.F.grad
 
     def _buffers(self):
-        n = self.n
-        npdt = np.float64 if self.real == ti.f64 else np.float32
+        n, npdt = self.n, self._npdt
         return (np.empty((n, 3), npdt), np.empty((n, 3), npdt), np.empty((n, 3, 3), npdt), np.empty((n, 3, 3), npdt))
+
+    def _host(self, arrays) -> tuple[np.ndarray, ...]:
+        # In the solver's precision: one compiled transfer kernel (and its fast launch) for every
+        # caller; the kernel would round to it anyway, so the values are the same.
+        return tuple(np.ascontiguousarray(a, dtype=self._npdt) for a in arrays)
 
     def read_frame(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(x (n,3), v (n,3), C (n,3,3), F (n,3,3)) at ``frame`` as fresh numpy arrays."""
         bufs = self._buffers()
-        self._fields_to_arrays(frame, self.n, *self._state(), *bufs)
+        self._launch.get_state(frame, self.n, *bufs)
         return bufs
 
     def write_frame(self, frame: int, x, v, C, F) -> None:
         """Set the state of the current n particles at ``frame`` (numpy arrays or CPU tensors)."""
-        self._arrays_to_fields(frame, self.n, *self._state(), *(np.ascontiguousarray(a) for a in (x, v, C, F)))
+        self._launch.put_state(frame, self.n, *self._host((x, v, C, F)))
 
     def read_grad(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Gradients of x, v, C, F at ``frame``."""
         bufs = self._buffers()
-        self._fields_to_arrays(frame, self.n, *self._grads(), *bufs)
+        self._launch.get_grad(frame, self.n, *bufs)
         return bufs
 
     def write_grad(self, frame: int, gx, gv, gC, gF) -> None:
         """Seed the gradients of x, v, C, F at ``frame``."""
-        self._arrays_to_fields(frame, self.n, *self._grads(), *(np.ascontiguousarray(a) for a in (gx, gv, gC, gF)))
+        self._launch.put_grad(frame, self.n, *self._host((gx, gv, gC, gF)))
 
     def collider_grads(self) -> tuple[np.ndarray, np.ndarray]:
         """Gradients w.r.t. collider poses: pos (S+1, K, 3), quat (S+1, K, 4), float64."""
         gpos, gquat = np.zeros((self.S + 1, self.K, 3)), np.zeros((self.S + 1, self.K, 4))
         if self.K:
-            self._collider_grads_to(gpos, gquat)  # one launch; Field.to_numpy costs ~150 us each
+            self._launch.collider_grads(gpos, gquat)  # one launch; Field.to_numpy costs ~150 us each
         return gpos, gquat
 
     @ti.kernel
@@ -631,14 +666,15 @@ class MPMSolver:
     def substep(self, s: int) -> None:
         """Advance frame s -> s+1."""
         n = self.n
-        self.compute_F_tmp(s, n)
-        self.svd(s, n)
-        self.plasticity_stress(s, n)
-        self.clear_grid(s)
-        self.compute_box(s, n)
-        self.p2g(s, n)
-        self.grid_op(s)
-        self.g2p(s, n)
+        F_tmp, svd, stress, clear, box, p2g, grid_op, g2p = self._launch.phases
+        F_tmp(s, n)
+        svd(s, n)
+        stress(s, n)
+        clear(s)
+        box(s, n)
+        p2g(s, n)
+        grid_op(s)
+        g2p(s, n)
 
     def advance(self, col_pos: np.ndarray, col_quat: np.ndarray, src: int = 0, dst: int = -1,
                 max_speed: float = math.inf) -> tuple[int, float]:
@@ -665,16 +701,16 @@ class MPMSolver:
         if self._serial:
             # an empty array has no data to pass; with K = 0 the kernel reads none of it
             pose = np.concatenate([pos, quat], -1) if self.K else np.zeros((self.S + 1, 1, 7))
-            bad, vmax = self._advance_fused(self.n, pose, src, dst, float(max_speed))
+            bad, vmax = self._launch.advance(self.n, pose, src, dst, float(max_speed))
             return int(bad), float(vmax)
         self.set_collider_poses(pos, quat)
         if src != 0:
-            self.copy_frame(src, 0, self.n)
+            self._launch.copy(src, 0, self.n)
         for s in range(self.S):
             self.substep(s)
         bad, vmax = self.health(self.S)
         if dst >= 0 and bad == 0 and vmax <= max_speed:
-            self.copy_frame(self.S, dst, self.n)
+            self._launch.copy(self.S, dst, self.n)
         return bad, vmax
 
     @ti.kernel
@@ -1052,7 +1088,7 @@ class MPMSolver:
 
     def zero_grads(self) -> None:
         """Zero the gradients the backward pass accumulates into (after the forward recompute)."""
-        self._zero_grads(self.n)
+        self._launch.zero_grads(self.n)
 
     def run_grad(self) -> None:
         """Backward of a whole action step: grads at frame S -> grads at frame 0 and collider poses.
@@ -1063,8 +1099,9 @@ class MPMSolver:
         in one kernel per substep 180 s; the whole step in one kernel 238 s, to save ~0.5-0.9 ms
         of launches per step.
         """
-        n = self.n
-        self.particle_grad(self.S, n)
-        for s in reversed(range(self.S)):
-            self.grid_grad(s)
-            self.particle_grad(s, n)
+        n, S, launch = self.n, self.S, self._launch
+        particle_grad, grid_grad = launch.particle_grad, launch.grid_grad
+        particle_grad(S, n)
+        for s in reversed(range(S)):
+            grid_grad(s)
+            particle_grad(s, n)
