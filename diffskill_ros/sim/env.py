@@ -227,8 +227,8 @@ class DoughEnv:
             arrs = [a.requires_grad_() for a in arrs]
         return ParticleState(*arrs)
 
-    def rollout(self, actions: torch.Tensor, tools: dict | None = None, state: ParticleState | None = None
-                ) -> tuple[list[ParticleState], list[dict]]:
+    def rollout(self, actions: torch.Tensor, tools: dict | None = None, state: ParticleState | None = None,
+                still: frozenset[str] = frozenset()) -> tuple[list[ParticleState], list[dict]]:
         """Differentiable open-loop rollout from the current state (the env itself does not move).
 
         Args:
@@ -237,6 +237,9 @@ class DoughEnv:
             tools: start tool states name -> (pos (3,), quat (4,), aux (1,)) tensors; default the
                 env's current tools (pass tensors with requires_grad for gradients w.r.t. them).
             state: start particle state; default the env's current state.
+            still: tools that do not move in this rollout (their action entries are ignored and
+                get no gradient); see :meth:`ToolRig.step`. A skill's optimisation passes the
+                tools it does not use.
 
         Returns:
             states: T+1 ParticleStates (index 0 = start); tool_states: T+1 dicts like ``tools``.
@@ -252,7 +255,7 @@ class DoughEnv:
         states, tool_traj = [st], [tools]
         for t in range(actions.shape[0]):
             a = actions[t].to(torch.float64).clamp(-1.0, 1.0)
-            col_pos, col_quat, tools = self.rig.step(tools, a)
+            col_pos, col_quat, tools = self.rig.step(tools, a, still)
             st = mpm_step(self.solver, st, col_pos, col_quat)
             states.append(st)
             tool_traj.append(tools)

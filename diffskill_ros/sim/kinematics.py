@@ -351,6 +351,19 @@ class ToolRig:
             world = world + shift[:, None]
         return p
 
+    def _still_poses(self, t: ToolSpec, pos, quat, aux, dtype) -> tuple:
+        """(S+1)-substep poses of a tool at rest, computed in numpy, as torch tensors of ``dtype``."""
+        pn, qn, xn = (v.detach().cpu().numpy() for v in (pos, quat, aux))
+        if t.actuated:
+            pn, qn, xn = tool_substep_poses(t, pn, qn, xn, np.zeros(t.action.dim), self.S)
+        else:
+            pn, qn, xn = (np.broadcast_to(pn, (self.S + 1, 3)), np.broadcast_to(qn, (self.S + 1, 4)),
+                          np.broadcast_to(xn, (self.S + 1, 1)))
+        geometry = self._geometry(np, np.float64)
+        if t.name in geometry:
+            pn = self._push_out_of_boards(t, geometry[t.name], pn, qn, xn)
+        return tuple(torch.from_numpy(np.ascontiguousarray(v)).to(dtype) for v in (pn, qn, xn))
+
     def initial_states(self, overrides: dict[str, np.ndarray] | None = None, numpy: bool = False
                        ) -> dict[str, ToolTensors]:
         """Start state of every tool; ``overrides`` maps tool name -> start position (3,).
@@ -365,7 +378,7 @@ class ToolRig:
             out[t.name] = arrs if numpy else tuple(torch.tensor(a, dtype=self.dtype) for a in arrs)
         return out
 
-    def step(self, states: dict[str, ToolTensors], action) -> tuple:
+    def step(self, states: dict[str, ToolTensors], action, still: frozenset[str] = frozenset()) -> tuple:
         """Collider poses over one action step and the tools' states at its end.
 
         Args:
@@ -373,6 +386,10 @@ class ToolRig:
                 arrays or torch tensors (gradients flow through torch ones).
             action: (A,) full normalized action vector, already clipped to [-1, 1], of the same
                 array type.
+            still: tools whose action this step is zero and needs no gradient (a skill moves one
+                tool). With torch inputs that need no gradient either, such a tool's poses are
+                computed in numpy: the same values, without ~1 ms of torch ops and their backward
+                per step. Their action entries are then ignored.
 
         Returns:
             col_pos (S+1, K, 3), col_quat (S+1, K, 4) in collider order, and the new states, in
@@ -384,6 +401,10 @@ class ToolRig:
         poses: dict[str, ToolTensors] = {}
         for t in self.task.tools:
             pos, quat, aux = states[t.name]
+            if t.name in still and isinstance(pos, torch.Tensor) and \
+                    not any(v.requires_grad for v in (pos, quat, aux)):
+                poses[t.name] = self._still_poses(t, pos, quat, aux, action.dtype)  # pushed out too
+                continue
             if t.actuated:
                 p, q, x = tool_substep_poses(t, pos, quat, aux, action[self.slices[t.name]], S)
             else:

@@ -132,6 +132,9 @@ def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarra
     else:
         contact = task.skill(skill).contact
     mask_np = skill_mask(task, skill)
+    # Tools this skill does not move: their poses need neither torch ops nor gradients (their
+    # action entries stay 0 under the mask, so the other entries' gradients are unchanged).
+    still = frozenset(name for name, sl in task.action_slices().items() if not mask_np[sl].any())
     start = env.particle_state()
     dtype = start.x.dtype
     obj = SkillObjective(task, goal, contact, cfg.subsample, cfg.step_stride, dtype)
@@ -166,7 +169,7 @@ def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarra
                 g["lr"] = lr * lr_scale
             t0 = time.perf_counter()
             try:
-                states, tools = env.rollout(torch.cat([a, rest]) if cfg.rest_steps else a, state=start)
+                states, tools = env.rollout(torch.cat([a, rest]) if cfg.rest_steps else a, state=start, still=still)
             except SimulationDiverged:
                 # Back off: return to the best iterate with half the step size.
                 lr_scale *= 0.5

@@ -64,6 +64,34 @@ def test_numpy_and_torch_rigs_agree(task_name):
                 np.testing.assert_allclose(x_n, x_t.numpy(), atol=1e-12)
 
 
+@pytest.mark.parametrize("task_name", TASKS)
+def test_still_tools_give_the_same_poses_and_gradients(task_name):
+    """``still`` tools (numpy poses, no graph) give bitwise the torch path's poses, and the moving
+    tool's action gradients are unchanged, over an episode that pushes tools into the board."""
+    task = load_task(task_name)
+    rig = K.ToolRig(task, 15)
+    rng = np.random.default_rng(2)
+    for mover in task.actuated_tools:
+        still = frozenset(t.name for t in task.tools if t.name != mover.name)
+        actions = np.zeros((12, task.action_dim))
+        actions[:, rig.slices[mover.name]] = rng.uniform(-1.0, 1.0, size=(12, mover.action.dim))
+        outs = []
+        for s in (frozenset(), still):
+            a = torch.tensor(actions, requires_grad=True)
+            st = rig.initial_states()
+            loss, poses = 0.0, []
+            for t in range(len(actions)):
+                pos, quat, st = rig.step(st, a[t], s)
+                poses.append((pos.detach(), quat.detach()))
+                loss = loss + (pos * torch.linspace(0.5, 1.5, pos.numel()).reshape(pos.shape)).sum() + quat[..., 1].sum()
+            loss.backward()
+            outs.append((poses, a.grad[:, rig.slices[mover.name]].clone()))
+        for (p0, q0), (p1, q1) in zip(outs[0][0], outs[1][0]):
+            assert torch.equal(p0, p1) and torch.equal(q0, q1)
+        assert torch.equal(outs[0][1], outs[1][1])
+        assert outs[1][1].abs().sum() > 0
+
+
 @pytest.mark.parametrize("task_name", ["LiftSpread", "GatherTransport"])
 def test_board_push_out_leaves_no_sample_inside(task_name):
     """Driving a board-colliding tool down into the board: after the push-out no surface sample
