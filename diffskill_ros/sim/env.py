@@ -237,9 +237,10 @@ class DoughEnv:
             tools: start tool states name -> (pos (3,), quat (4,), aux (1,)) tensors; default the
                 env's current tools (pass tensors with requires_grad for gradients w.r.t. them).
             state: start particle state; default the env's current state.
-            still: tools that do not move in this rollout (their action entries are ignored and
-                get no gradient); see :meth:`ToolRig.step`. A skill's optimisation passes the
-                tools it does not use.
+            still: tools whose actions are zero throughout (a skill's unused tools, as the
+                trajectory optimiser passes them): while their start state needs no gradient,
+                their poses skip autograd and their action entries get none; see
+                :meth:`ToolRig.step`.
 
         Returns:
             states: T+1 ParticleStates (index 0 = start); tool_states: T+1 dicts like ``tools``.

@@ -63,7 +63,7 @@ class FastLaunch:
             elif kind == _FLOAT:
                 ctx.set_arg_float((i,), float(a))
             else:
-                if not (isinstance(a, np.ndarray) and a.dtype == spec and a.flags.c_contiguous):
+                if not (isinstance(a, np.ndarray) and (a.dtype, a.ndim) == spec and a.flags.c_contiguous):
                     return self._kernel(*self._templates, *args)  # another specialisation
                 ctx.set_arg_external_array_with_shape((i,), int(a.ctypes.data), a.nbytes, a.shape, 0)
         self._prog.launch_kernel(self._ckd, ctx)
@@ -94,7 +94,7 @@ class FastLaunch:
                                                          id(anno.dtype) not in primitive_types.type_ids):
                         return
                     kinds.append(_ARRAY)
-                    specs.append(a.dtype)
+                    specs.append((a.dtype, a.ndim))  # what the compiled specialisation expects
                 elif anno in primitive_types.integer_types and isinstance(a, (int, np.integer)):
                     kinds.append(_INT)
                     specs.append(None)

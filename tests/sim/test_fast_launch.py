@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import taichi as ti
 import torch
+from taichi.lang.exception import TaichiIndexError
 
 from diffskill_ros.sim import fast_launch
 from diffskill_ros.sim.backend import init_taichi
@@ -53,6 +54,10 @@ def test_fast_path_matches_the_normal_call(fast_on):
     third = launch(3, a.astype(np.float32), 1.0)
     np.testing.assert_array_equal(np.array(third), [1.0 + 3, 3.0 + 3])
     np.testing.assert_array_equal(probe.f.to_numpy()[3], a[:, 1] + 3)
+    # An array of another rank (same dtype) also goes to the normal call, which compiles it and
+    # reports that this kernel cannot index it (the fast path would have read it as rank 2).
+    with pytest.raises(TaichiIndexError):
+        launch(1, np.ones((8, 2, 1)), 5.0)
     # A non-contiguous array too (Taichi's own call rejects it with its own error).
     with pytest.raises(ValueError, match="contiguous"):
         launch(0, np.ones((8, 4))[:, ::2], 1.0)
