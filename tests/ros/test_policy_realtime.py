@@ -147,7 +147,10 @@ def test_new_plan_stops_then_full_execution_with_resets(stack):
     assert "plan changed" in _wait_state(s, "stopped", t_new)
     _all_stopped_after(s, t_new)
     t0 = _start(s)
-    _wait_state(s, "finished", t0, timeout=60.0)
+    # A wait, not a bound: both skills at the control rate against a real-time sim_node. On a slow
+    # shared machine the sim steps slower than real time and the episode took over 60 s once
+    # (passing in the run before); the wait ends as soon as the state is reached.
+    _wait_state(s, "finished", t0, timeout=180.0)
     # both skills ran on their own tools; the sim counted the tool reset between them
     for tool in plan["skills"]:
         assert any(m for tt, m in s["twists"][tool] if tt > t0), f"skill {tool} never moved"
