@@ -73,7 +73,7 @@ class _Launchers:
     zero_grads: FastLaunch
     grid_grad: FastLaunch
     particle_grad: FastLaunch
-    phases: list
+    phases: list[FastLaunch]  # the parallel path's substep phases, in order
 
 
 class SimulationDiverged(RuntimeError):
@@ -206,14 +206,12 @@ class MPMSolver:
         if n > self.capacity:
             raise ValueError(f"{n} particles exceed the simulator capacity {self.capacity}")
         self.n = n
-        npdt = np.float64 if self.real == ti.f64 else np.float32
-        full = lambda a, shape: np.ascontiguousarray(np.concatenate([a, np.zeros((self.capacity - n,) + shape)]).astype(npdt))  # noqa: E731
+        full = lambda a, shape: np.concatenate([a, np.zeros((self.capacity - n,) + shape)])  # noqa: E731
         eye = np.broadcast_to(np.eye(3), (n, 3, 3))
         # The whole capacity: unused slots get zeros (never read, but never stale NaN either).
-        self._arrays_to_fields(*self._state(), frame, self.capacity, full(x, (3,)),
-                               full(np.zeros((n, 3)) if v is None else v, (3,)),
-                               full(np.zeros((n, 3, 3)) if C is None else C, (3, 3)),
-                               full(eye if F is None else F, (3, 3)))
+        self._launch.put_state(frame, self.capacity, *self._host((
+            full(x, (3,)), full(np.zeros((n, 3)) if v is None else v, (3,)),
+            full(np.zeros((n, 3, 3)) if C is None else C, (3, 3)), full(eye if F is None else F, (3, 3)))))
 
     @ti.kernel
     def _fields_to_arrays(self, X: ti.template(), V: ti.template(), Cf: ti.template(), Ff: ti.template(),
@@ -241,12 +239,6 @@ class MPMSolver:
                 for j in ti.static(range(3)):
                     Cf[f, p][i, j] = C[p, i, j]
                     Ff[f, p][i, j] = F[p, i, j]
-
-    def _state(self) -> tuple:
-        return self.x, self.v, self.C, self.F
-
-    def _grads(self) -> tuple:
-        return self.x.grad, self.v.grad, self.C.grad, self.F.grad
 
     def _buffers(self):
         n, npdt = self.n, self._npdt
@@ -300,9 +292,8 @@ class MPMSolver:
         """Collider poses for substeps 0..S: pos (S+1, K, 3), quat (S+1, K, 4) (w, x, y, z)."""
         if self.K == 0:
             return
-        npdt = np.float64 if self.real == ti.f64 else np.float32
-        self.col_pos.from_numpy(np.ascontiguousarray(pos, dtype=npdt))
-        self.col_quat.from_numpy(np.ascontiguousarray(quat, dtype=npdt))
+        self.col_pos.from_numpy(np.ascontiguousarray(pos, dtype=self._npdt))
+        self.col_quat.from_numpy(np.ascontiguousarray(quat, dtype=self._npdt))
 
     @ti.kernel
     def copy_frame(self, src: ti.i32, dst: ti.i32, n: ti.i32):
