@@ -24,8 +24,8 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from ros_tools._graph import (import_type, msg_to_plain, spin_until_stable, start_probe, stop_probe,
-                              to_yaml, topic_types)
+from ros_tools._graph import (import_type, msg_to_plain, other_nodes, spin_until_stable, start_probe,
+                              stop_probe, to_yaml, topic_types)
 
 
 def _list(node, args) -> int:
@@ -60,10 +60,12 @@ def _info(node, args) -> int:
     if not types:
         print(f"Unknown topic '{args.topic_name}'", file=sys.stderr)
         return 1
+    # Each remote participant's endpoints arrive separately (no daemon holds the graph), so the
+    # answer counts as settled only once the node list and both counts stopped changing.
     def query():
-        return (len(node.get_publishers_info_by_topic(args.topic_name)),
-                len(node.get_subscriptions_info_by_topic(args.topic_name)) + 1)
-    spin_until_stable(node, query, min(args.spin_time, 1.0))
+        return (tuple(sorted(other_nodes(node))), len(node.get_publishers_info_by_topic(args.topic_name)),
+                len(node.get_subscriptions_info_by_topic(args.topic_name)))
+    spin_until_stable(node, query, args.spin_time, settle=1.0)
     pubs = node.get_publishers_info_by_topic(args.topic_name)
     subs = node.get_subscriptions_info_by_topic(args.topic_name)
     print(f"Type: {', '.join(types)}")

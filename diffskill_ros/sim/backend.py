@@ -6,6 +6,8 @@ is idempotent for the same settings and refuses different ones after the first c
 
 from __future__ import annotations
 
+import atexit
+import multiprocessing.util
 import os
 from dataclasses import dataclass
 
@@ -82,11 +84,33 @@ def init_taichi(backend: Backend | None = None) -> Backend:
     if cache:
         kwargs["offline_cache_file_path"] = cache
     ti.init(**kwargs)
+    atexit.register(_write_offline_cache)
+    # multiprocessing children (the demo generator's pool) leave through os._exit, which skips
+    # atexit; their exit still runs multiprocessing's finalisers.
+    multiprocessing.util.Finalize(None, _write_offline_cache, exitpriority=0)
     if backend.torch_threads > 0:
         import torch
         torch.set_num_threads(backend.torch_threads)
     _current = backend
     return backend
+
+
+def _write_offline_cache() -> None:
+    """Finalise Taichi at interpreter exit, which writes its offline cache to disk.
+
+    Taichi 1.7.4 writes the cache only when its program is finalised (``ti.reset()``), and at a
+    plain interpreter exit that never happens once a simulator exists: every process then
+    recompiled from scratch (a LiftSpread/tiny sim_node start: 36 s cold, 3.8 s cached here).
+    Runs on a normal exit and after Ctrl-C (also in multiprocessing workers), not after SIGKILL.
+    """
+    global _current
+    if _current is None:
+        return
+    try:
+        ti.reset()
+    except Exception as exc:  # noqa: BLE001 - exiting anyway; a lost cache only costs time
+        print(f"diffskill_ros: could not write Taichi's offline cache: {exc}", flush=True)
+    _current = None
 
 
 def current_backend() -> Backend | None:

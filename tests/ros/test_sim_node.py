@@ -119,8 +119,14 @@ def test_introspection_lists_and_echoes_the_sim(sim):
     assert "distortion_model: plumb_bob" in out.stdout and f"width: {W}" in out.stdout
     out = run("diffskill_ros.topic", "echo", "/goal/color/image_raw", "--once", "--no-arr")  # latched
     assert "encoding: rgb8" in out.stdout
-    out = run("diffskill_ros.topic", "info", COLOR)
-    assert "Publisher count: 1" in out.stdout
+    # A fresh process discovers each participant's endpoints separately: ask again (within a
+    # deadline) until the graph it sees holds the sim's publisher.
+    deadline = time.monotonic() + 60.0
+    while True:
+        out = run("diffskill_ros.topic", "--spin-time", "5", "info", COLOR)
+        if "Publisher count: 1" in out.stdout or time.monotonic() > deadline:
+            break
+    assert "Publisher count: 1" in out.stdout, out.stdout + out.stderr
     out = run("diffskill_ros.node", "list")
     assert "/sim_node" in out.stdout.splitlines()
 
