@@ -69,12 +69,16 @@ def _cmd(out, configs):
 
 def test_kill9_midrun_then_resume(tmp_path):
     out = tmp_path / "ds"
-    n = 4
+    n = 5
+    # A first run that ends normally writes Taichi's offline cache, so the killed run and the
+    # resume (and the later tests' workers) load their kernels instead of compiling them again.
+    r = subprocess.run(_cmd(out, 1), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
     p = subprocess.Popen(_cmd(out, n), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 240
-        while time.time() < deadline and len(list(out.glob("*.npz"))) < 1 and p.poll() is None:
-            time.sleep(0.2)
+        while time.time() < deadline and len(list(out.glob("*.npz"))) < 2 and p.poll() is None:
+            time.sleep(0.05)
         assert p.poll() is None, "generation finished before it could be killed"
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
@@ -82,7 +86,7 @@ def test_kill9_midrun_then_resume(tmp_path):
         if p.poll() is None:
             p.kill()
     before = len(list(out.glob("*.npz")))
-    assert 1 <= before < n
+    assert 2 <= before < n
     r = subprocess.run(_cmd(out, n), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     scan = scan_dataset(out)
