@@ -9,14 +9,23 @@
 - :func:`bench_planner`, :func:`bench_policy`: ``python -m diffskill_ros.bench planner|policy``.
 """
 
-from diffskill_ros.planning.bench import bench_planner, bench_policy
-from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig, resolve_dtype
-from diffskill_ros.planning.execute import Command, ExecutionTrace, SkillExecutor, execute_plan, models_policy
-from diffskill_ros.planning.planner import AdamResult, adam_optimize, project_ball
-from diffskill_ros.planning.search import (PlanResult, SequenceResult, plan_with_models, score_terms, search_plans,
-                                           subgoal_images, tool_sequences)
+import importlib
 
-__all__ = ["AdamResult", "Command", "ExecutionTrace", "ExecutorConfig", "PlanResult", "PlannerConfig",
-           "SequenceResult", "SkillExecutor", "adam_optimize", "bench_planner", "bench_policy", "execute_plan",
-           "models_policy", "plan_with_models", "project_ball", "resolve_dtype", "score_terms", "search_plans",
-           "subgoal_images", "tool_sequences"]
+# Names resolve on first use (PEP 562), so importing one light submodule (``planning.config``:
+# a CLI's ``--help``) does not load torch and Taichi through the rest.
+_WHERE = {
+    "bench_planner": "bench", "bench_policy": "bench",
+    "ExecutorConfig": "config", "PlannerConfig": "config", "resolve_dtype": "config",
+    "Command": "execute", "ExecutionTrace": "execute", "SkillExecutor": "execute", "execute_plan": "execute",
+    "models_policy": "execute",
+    "AdamResult": "planner", "adam_optimize": "planner", "project_ball": "planner",
+    "PlanResult": "search", "SequenceResult": "search", "plan_with_models": "search", "score_terms": "search",
+    "search_plans": "search", "subgoal_images": "search", "tool_sequences": "search",
+}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)

@@ -29,6 +29,11 @@ class Backend:
             (tool kinematics, per-step losses) is many tiny tensors; with more than one thread,
             torch's OpenMP workers contend with Taichi's and a tool-kinematics step took 14 ms
             instead of 0.6 ms here. 0 leaves torch's setting alone.
+        cfg_optimization: Taichi's control-flow-graph optimisation pass (store forwarding and
+            dead-store elimination across the whole kernel). Off by default: on the simulator's
+            large fused kernels it made cold compiles 2.5-3.5x slower (LiftSpread 66 -> 27 s,
+            CutRearrange 84 -> 24 s, GatherTransport 94 -> 29 s, forward + backward) for no
+            runtime gain that stood out of the noise (-4..+5% on 50-step rollouts; session 6).
     """
 
     arch: str = "cpu"
@@ -36,6 +41,7 @@ class Backend:
     threads: int = 2
     debug: bool = False
     torch_threads: int = 1
+    cfg_optimization: bool = False
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
@@ -48,13 +54,15 @@ _current: Backend | None = None
 
 
 def default_backend() -> Backend:
-    """Backend from the environment: DIFFSKILL_ARCH, DIFFSKILL_PRECISION, DIFFSKILL_THREADS."""
+    """Backend from the environment: DIFFSKILL_ARCH, DIFFSKILL_PRECISION, DIFFSKILL_THREADS,
+    DIFFSKILL_TAICHI_DEBUG, DIFFSKILL_TORCH_THREADS, DIFFSKILL_TAICHI_CFG_OPT (1 = on)."""
     return Backend(
         arch=os.environ.get("DIFFSKILL_ARCH", "cpu"),
         precision=os.environ.get("DIFFSKILL_PRECISION", "f32"),
         threads=int(os.environ.get("DIFFSKILL_THREADS", "2")),
         debug=os.environ.get("DIFFSKILL_TAICHI_DEBUG", "0") == "1",
         torch_threads=int(os.environ.get("DIFFSKILL_TORCH_THREADS", "1")),
+        cfg_optimization=os.environ.get("DIFFSKILL_TAICHI_CFG_OPT", "0") == "1",
     )
 
 
@@ -76,6 +84,7 @@ def init_taichi(backend: Backend | None = None) -> Backend:
         default_fp=ti.f64 if backend.precision == "f64" else ti.f32,
         debug=backend.debug,
         offline_cache=True,
+        cfg_optimization=backend.cfg_optimization,
         log_level=ti.WARN,
     )
     if backend.arch == "cpu":
