@@ -90,3 +90,44 @@ def declare_dataclass(node: Any, cls: type, prefix: str = "") -> Any:
     for name, default in names.items():
         node.declare_parameter(name, default, ParameterDescriptor(dynamic_typing=isinstance(default, float)))
     return parameters_to_dataclass(cls, {n: node.get_parameter(n).value for n in names}, prefix)
+
+
+def field_docs(cls: type, prefix: str = "") -> dict[str, str]:
+    """{dotted parameter name: description} from the ``Args:`` sections of ``cls``'s docstrings.
+
+    Nested dataclass fields are described from their own class's docstring (``planner.lr``).
+    A field without an ``Args:`` entry gets ''.
+    """
+    own: dict[str, str] = {}
+    key = None
+    for line in (cls.__doc__ or "").split("Args:", 1)[-1].splitlines():
+        s = line.strip()
+        head = s.split(":", 1)
+        if len(head) == 2 and head[0].isidentifier() and line.startswith(" " * 8) and not line.startswith(" " * 12):
+            key = head[0]
+            own[key] = head[1].strip()
+        elif key and s:
+            own[key] += " " + s
+        elif not s:
+            key = None
+    out: dict[str, str] = {}
+    for f, _hint in _fields(cls):
+        default = _default(f)
+        if dataclasses.is_dataclass(default):
+            out.update(field_docs(type(default), f"{prefix}{f.name}."))
+        else:
+            out[f"{prefix}{f.name}"] = own.get(f.name, "")
+    return out
+
+
+def parameters_help(cls: type, width: int = 100) -> str:
+    """Text listing every parameter of ``cls`` with its default and description (a ``--help``)."""
+    import textwrap
+
+    docs = field_docs(cls)
+    lines = []
+    for name, value in dataclass_to_parameters(cls).items():
+        lines.append(f"  {name} (default {value!r})")
+        if docs.get(name):
+            lines += textwrap.wrap(docs[name], width, initial_indent=" " * 6, subsequent_indent=" " * 6)
+    return "\n".join(lines)

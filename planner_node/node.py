@@ -134,4 +134,7 @@ class PlannerNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Run the node until Ctrl-C; returns the exit status (2 on invalid parameters or models)."""
     from ros_tools.spin import run_node
-    return run_node("planner_node", PlannerNode, args)
+    return run_node("planner_node", PlannerNode, args, config_cls=PlannerNodeConfig,
+                    description="Plans the tool sequence and latent subgoals from the camera and goal images "
+                                "(on /planner/plan or a new goal) and publishes /plan and the decoded subgoal "
+                                "images.")

@@ -357,4 +357,7 @@ def _make_policy_node() -> PolicyNode:
 def main(args: list[str] | None = None) -> int:
     """Run the node until Ctrl-C; returns the exit status (2 on invalid parameters or a failed configure)."""
     from ros_tools.spin import run_node
-    return run_node("policy_node", _make_policy_node, args)
+    return run_node("policy_node", _make_policy_node, args, config_cls=PolicyNodeConfig,
+                    description="Lifecycle node that executes the latest /plan with the goal-conditioned skill "
+                                "policies: TwistStamped to the active tool only, tool resets between skills, "
+                                "every tool stopped on /policy/stop, a stale observation or a plan change.")

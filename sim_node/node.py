@@ -199,4 +199,8 @@ class SimNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Run the node until Ctrl-C; returns the exit status (2 on invalid parameters)."""
     from ros_tools.spin import run_node
-    return run_node("sim_node", SimNode, args, errors=(ValueError,))
+    from sim_node.params import SimNodeConfig
+    return run_node("sim_node", SimNode, args, errors=(ValueError,), config_cls=SimNodeConfig,
+                    description="The dough simulator as a ROS 2 node: publishes RGB-D images with camera_info, "
+                                "tool poses, joint states and the goal images; moves the tools on TwistStamped "
+                                "commands (realtime) or one step per /sim/step (lockstep).")

@@ -173,14 +173,6 @@ def build(values: dict) -> SimNodeConfig:
 
 
 def _field_docs() -> dict[str, str]:
-    out, key = {}, None
-    doc = SimNodeConfig.__doc__ or ""
-    for line in doc.split("Args:")[-1].splitlines():
-        s = line.strip()
-        head = s.split(":", 1)
-        if len(head) == 2 and head[0].isidentifier() and line.startswith(" " * 8) and not line.startswith(" " * 12):
-            key = head[0]
-            out[key] = head[1].strip()
-        elif key and s:
-            out[key] += " " + s
-    return out
+    from msgs_adapters.params import field_docs
+
+    return field_docs(SimNodeConfig)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 
@@ -293,3 +294,43 @@ def test_twist_matches_simulator_kinematics(tool_name, action):
     w_sim = _rotvec(dq) / period
     msg = _twist(ma.sim_to_world_points(v_sim), ma.sim_to_world_points(w_sim))
     np.testing.assert_allclose(ma.twist_to_action(msg, tool, period, q0), action, atol=1e-9)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Inner:
+    """Inner settings.
+
+    Args:
+        lr: step size, a
+            long description on two lines.
+        steps: how many.
+    """
+
+    lr: float = 0.5
+    steps: int = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class _Outer:
+    """Outer settings.
+
+    Args:
+        name: what it is called.
+        inner: nested settings.
+    """
+
+    name: str = "x"
+    undocumented: bool = True
+    inner: _Inner = dataclasses.field(default_factory=_Inner)
+
+
+def test_field_docs_and_parameters_help_cover_nested_fields():
+    from msgs_adapters.params import dataclass_to_parameters, field_docs, parameters_help
+
+    docs = field_docs(_Outer)
+    assert docs == {"name": "what it is called.", "undocumented": "",
+                    "inner.lr": "step size, a long description on two lines.", "inner.steps": "how many."}
+    text = parameters_help(_Outer)
+    for name, value in dataclass_to_parameters(_Outer).items():
+        assert f"  {name} (default {value!r})" in text
+    assert "long description on two lines." in text

@@ -56,3 +56,20 @@ def test_unknown_topic_fails_cleanly(ros_domain):
     assert out.returncode == 1 and "Unknown topic" in out.stderr
     out = _run("diffskill_ros.topic", "echo", "/nope", "--timeout", "0.5")
     assert out.returncode == 1
+
+
+@pytest.mark.parametrize("node", ["sim_node", "planner_node", "policy_node"])
+def test_node_help_lists_every_parameter_and_starts_nothing(ros_domain, node):
+    import importlib
+
+    from msgs_adapters.params import dataclass_to_parameters
+
+    cls = {"sim_node": ("sim_node.params", "SimNodeConfig"), "planner_node": ("planner_node.node", "PlannerNodeConfig"),
+           "policy_node": ("policy_node.node", "PolicyNodeConfig")}[node]
+    config = getattr(importlib.import_module(cls[0]), cls[1])
+    out = _run(node, "--help")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith(f"usage: python -m {node}")
+    for name in dataclass_to_parameters(config):
+        assert f"  {name} (default " in out.stdout, name
+    assert "ready" not in out.stdout + out.stderr and "Taichi" not in out.stdout + out.stderr
