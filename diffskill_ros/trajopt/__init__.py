@@ -8,23 +8,19 @@
 - :func:`bench_trajopt` (bench.py): timing of one 50-step skill optimisation.
 """
 
-from diffskill_ros.trajopt.config import PRESETS, TrajOptConfig, preset
-from diffskill_ros.trajopt.losses import LossParts, SkillObjective, evaluated_steps
-from diffskill_ros.trajopt.optimizer import TrajOptResult, optimize_actions, settle, skill_mask, solve
+import importlib
 
-__all__ = ["PRESETS", "TrajOptConfig", "preset", "LossParts", "SkillObjective", "evaluated_steps",
-           "TrajOptResult", "optimize_actions", "settle", "skill_mask", "solve", "reset_motion",
-           "trajopt_oracle", "bench_trajopt"]
+# Every name resolves on first use (PEP 562): the config alone (``EvalConfig``'s preset check,
+# a CLI's ``--help``) then loads no torch, Taichi or renderer.
+_WHERE = {"PRESETS": "config", "TrajOptConfig": "config", "preset": "config",
+          "LossParts": "losses", "SkillObjective": "losses", "evaluated_steps": "losses",
+          "TrajOptResult": "optimizer", "optimize_actions": "optimizer", "settle": "optimizer",
+          "skill_mask": "optimizer", "solve": "optimizer", "reset_motion": "reset_motion",
+          "trajopt_oracle": "oracle", "bench_trajopt": "bench"}
+__all__ = list(_WHERE)
 
 
-def __getattr__(name):  # lazy: these pull in the renderer / tqdm only when used
-    if name == "reset_motion":
-        from diffskill_ros.trajopt.reset_motion import reset_motion
-        return reset_motion
-    if name == "trajopt_oracle":
-        from diffskill_ros.trajopt.oracle import trajopt_oracle
-        return trajopt_oracle
-    if name == "bench_trajopt":
-        from diffskill_ros.trajopt.bench import bench_trajopt
-        return bench_trajopt
-    raise AttributeError(name)
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
