@@ -9,7 +9,7 @@
 - :func:`bench_planner`, :func:`bench_policy`: ``python -m diffskill_ros.bench planner|policy``.
 """
 
-import importlib
+from diffskill_ros._lazy import lazy_attributes
 
 # Names resolve on first use (PEP 562), so importing one light submodule (``planning.config``:
 # a CLI's ``--help``) does not load torch and Taichi through the rest.
@@ -23,9 +23,4 @@ _WHERE = {
     "search_plans": "search", "subgoal_images": "search", "tool_sequences": "search",
 }
 __all__ = sorted(_WHERE)
-
-
-def __getattr__(name: str):
-    if name not in _WHERE:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+__getattr__ = lazy_attributes(__name__, _WHERE)

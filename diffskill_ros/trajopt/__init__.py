@@ -8,7 +8,7 @@
 - :func:`bench_trajopt` (bench.py): timing of one 50-step skill optimisation.
 """
 
-import importlib
+from diffskill_ros._lazy import lazy_attributes
 
 # Every name resolves on first use (PEP 562): the config alone (``EvalConfig``'s preset check,
 # a CLI's ``--help``) then loads no torch, Taichi or renderer.
@@ -18,9 +18,4 @@ _WHERE = {"PRESETS": "config", "TrajOptConfig": "config", "preset": "config",
           "skill_mask": "optimizer", "solve": "optimizer", "reset_motion": "reset_motion",
           "trajopt_oracle": "oracle", "bench_trajopt": "bench"}
 __all__ = list(_WHERE)
-
-
-def __getattr__(name: str):
-    if name not in _WHERE:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+__getattr__ = lazy_attributes(__name__, _WHERE)
