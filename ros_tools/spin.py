@@ -12,9 +12,9 @@ def node_help(prog: str, config_cls: type, description: str) -> str:
 
     from msgs_adapters.params import parameters_help
 
-    return (f"usage: python -m {prog} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] "
-            f"[-r __ns:=/NS] ...]\n\n{textwrap.fill(description, 100)}\n\nparameters (set with -p NAME:=VALUE or a params "
-            f"file; {prog}/params.yaml lists them):\n{parameters_help(config_cls)}")
+    usage = f"usage: python -m {prog} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r __ns:=/NS] ...]"
+    params = f"parameters (set with -p NAME:=VALUE or a params file; {prog}/params.yaml lists them):"
+    return f"{usage}\n\n{textwrap.fill(description, 100)}\n\n{params}\n{parameters_help(config_cls)}"
 
 
 def run_node(prog: str, make_node: Callable[[], object], args: list[str] | None = None,

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 from diffskill_ros.config import PROFILES
 from diffskill_ros.tasks import TASK_NAMES
+from msgs_adapters.params import field_docs
 
 SPLITS = ("train", "val", "test")
 
@@ -126,7 +127,7 @@ def declare(node) -> SimNodeConfig:
     """
     from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
-    docs = _field_docs()
+    docs = field_docs(SimNodeConfig)
     for f in dataclasses.fields(SimNodeConfig):
         # Dynamically typed, so a wrong type (``-p control_rate:=fast``, a list for a string) is
         # a clear ValueError from build() rather than rclpy's exception; floats take integers.
@@ -171,8 +172,3 @@ def build(values: dict) -> SimNodeConfig:
         out[f.name] = v
     return SimNodeConfig(**out)
 
-
-def _field_docs() -> dict[str, str]:
-    from msgs_adapters.params import field_docs
-
-    return field_docs(SimNodeConfig)

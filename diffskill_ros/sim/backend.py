@@ -9,6 +9,7 @@ from __future__ import annotations
 import atexit
 import multiprocessing.util
 import os
+import sys
 from dataclasses import dataclass
 
 import taichi as ti
@@ -108,7 +109,7 @@ def _write_offline_cache() -> None:
     """Finalise Taichi at interpreter exit, which writes its offline cache to disk.
 
     Taichi 1.7.4 writes the cache only when its program is finalised (``ti.reset()``), and at a
-    plain interpreter exit that never happens once a simulator exists: every process then
+    plain interpreter exit that did not happen once a simulator had rendered: every process then
     recompiled from scratch (a LiftSpread/tiny sim_node start: 36 s cold, 3.8 s cached here).
     Runs on a normal exit and after Ctrl-C (also in multiprocessing workers), not after SIGKILL.
     """
@@ -118,7 +119,7 @@ def _write_offline_cache() -> None:
     try:
         ti.reset()
     except Exception as exc:  # noqa: BLE001 - exiting anyway; a lost cache only costs time
-        print(f"diffskill_ros: could not write Taichi's offline cache: {exc}", flush=True)
+        print(f"diffskill_ros: could not write Taichi's offline cache: {exc}", file=sys.stderr, flush=True)
     _current = None
 
 
