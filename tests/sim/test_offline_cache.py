@@ -6,8 +6,8 @@ import textwrap
 
 import pytest
 
-# A fresh process that builds a tiny Lift scene, takes one step and renders (once the renderer had
-# run, Taichi never finalised at a plain exit before session 6; without it, it did).
+# A fresh process that builds a tiny Lift scene and renders it (once the renderer had run, Taichi
+# never finalised at a plain exit before session 6). No step: its kernels would only add compile time.
 _STEP = textwrap.dedent("""
     import numpy as np
     from diffskill_ros.sim.backend import init_taichi
@@ -20,7 +20,6 @@ _STEP = textwrap.dedent("""
         task = load_task("Lift")
         env = DoughEnv(task, "tiny")
         env.reset(make_configuration(task, "train", 0, profile="tiny"))
-        env.step(np.zeros(env.action_dim))
         env.render()
         return env.n_particles
 """)
