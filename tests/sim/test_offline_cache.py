@@ -8,14 +8,13 @@ import pytest
 
 # A fresh process that builds a tiny Lift scene and renders it (once the renderer had run, Taichi
 # never finalised at a plain exit before session 6). No step: its kernels would only add compile time.
-_STEP = textwrap.dedent("""
-    import numpy as np
+_RENDER = textwrap.dedent("""
     from diffskill_ros.sim.backend import init_taichi
     from diffskill_ros.sim.env import DoughEnv
     from diffskill_ros.tasks import load_task
     from diffskill_ros.tasks.generators import make_configuration
 
-    def step(_=None):
+    def render(_=None):
         init_taichi()
         task = load_task("Lift")
         env = DoughEnv(task, "tiny")
@@ -24,12 +23,12 @@ _STEP = textwrap.dedent("""
         return env.n_particles
 """)
 
-_MAIN = _STEP + "\nprint(step())\n"
-_POOL = _STEP + textwrap.dedent("""
+_MAIN = _RENDER + "\nprint(render())\n"
+_POOL = _RENDER + textwrap.dedent("""
     if __name__ == "__main__":
         import concurrent.futures as cf, multiprocessing as mp
         with cf.ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-            print(pool.submit(step).result())
+            print(pool.submit(render).result())
 """)
 
 
