@@ -87,8 +87,10 @@ def declare_dataclass(node: Any, cls: type, prefix: str = "") -> Any:
     from rcl_interfaces.msg import ParameterDescriptor
 
     names = dataclass_to_parameters(cls, prefix)
+    docs = field_docs(cls, prefix)
     for name, default in names.items():
-        node.declare_parameter(name, default, ParameterDescriptor(dynamic_typing=isinstance(default, float)))
+        node.declare_parameter(name, default, ParameterDescriptor(
+            description=docs.get(name, ""), dynamic_typing=isinstance(default, float)))
     return parameters_to_dataclass(cls, {n: node.get_parameter(n).value for n in names}, prefix)
 
 
@@ -100,7 +102,8 @@ def field_docs(cls: type, prefix: str = "") -> dict[str, str]:
     """
     own: dict[str, str] = {}
     key = None
-    for line in (cls.__doc__ or "").split("Args:", 1)[-1].splitlines():
+    doc = cls.__doc__ or ""
+    for line in (doc.split("Args:", 1)[1] if "Args:" in doc else "").splitlines():
         s = line.strip()
         head = s.split(":", 1)
         if len(head) == 2 and head[0].isidentifier() and line.startswith(" " * 8) and not line.startswith(" " * 12):
