@@ -138,3 +138,26 @@ def test_normalization_maps_nan_to_far():
     assert Normalization.from_dict(n.to_dict()) == n
     with pytest.raises(ValueError):
         Normalization(depth_near=1.0, depth_far=0.5)
+
+
+def test_particles_are_optional_and_round_trip(tmp_path):
+    from diffskill_ros.data.synthetic import make_synthetic_trajectory
+    with_p = make_synthetic_trajectory(("rolling_pin", "spatula"), "spatula", 0, 4, 0, particles=True)
+    assert with_p.particles.shape == (5, 64, 3) and with_p.goal_particles.shape == (64, 3)
+    write_trajectory(tmp_path / "p.npz", with_p)
+    back = read_trajectory(tmp_path / "p.npz")
+    np.testing.assert_array_equal(back.particles, with_p.particles)
+    np.testing.assert_array_equal(back.goal_particles, with_p.goal_particles)
+    # Files written before particles were stored read back with None.
+    old = make_synthetic_trajectory(("rolling_pin", "spatula"), "spatula", 0, 4, 0)
+    write_trajectory(tmp_path / "old.npz", old)
+    back = read_trajectory(tmp_path / "old.npz")
+    assert back.particles is None and back.goal_particles is None
+    bad = make_synthetic_trajectory(("rolling_pin", "spatula"), "spatula", 0, 4, 0, particles=True)
+    bad.particles = bad.particles[:-1]  # one frame short
+    with pytest.raises(ValueError, match="particles"):
+        write_trajectory(tmp_path / "bad.npz", bad)
+    bad.particles = np.full((5, 64, 3), np.nan, np.float32)
+    with pytest.raises(ValueError, match="non-finite"):
+        write_trajectory(tmp_path / "bad.npz", bad)
+    assert not (tmp_path / "bad.npz").exists()

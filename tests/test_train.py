@@ -203,3 +203,48 @@ def test_goal_reconstruction_training_reports_both_goal_kinds(tmp_path):
         assert np.isfinite(m[f"action_mse/{tool}"]) and np.isfinite(m[f"action_mse_recon_goal/{tool}"])
     with pytest.raises(ValueError, match="goal_recon_p"):
         TrainConfig(goal_recon_p=1.5)
+
+
+def test_reward_bank_distances_cache_and_relabelled_training(tmp_path):
+    from diffskill_ros.config import LossConfig
+    from diffskill_ros.data.dataset import DemoDataset
+    from diffskill_ros.losses.sinkhorn import loss_kwargs, sinkhorn_distance
+    from diffskill_ros.train.reward_bank import build_reward_bank
+
+    make_synthetic_dataset(tmp_path / "d", n_traj=4, T=3, seed=0, particles=True)
+    ds = DemoDataset.load(tmp_path / "d")
+    trajs = np.arange(ds.n_traj)
+    loss = LossConfig()
+    bank = build_reward_bank(ds, trajs, 12, loss, seed=0, cache=tmp_path / "bank.npz")
+    assert len(bank) == 12 and np.all(ds.traj_of_frame[bank.frame] != bank.goal_traj)
+    # Each value is the Sinkhorn distance of that frame's particles to that goal's (64 points < subsample).
+    for i in (0, 5, 11):
+        tr = ds.traj_of_frame[bank.frame[i]]
+        x = torch.from_numpy(ds.particles[tr][bank.frame[i] - ds.start[tr]])
+        y = torch.from_numpy(ds.goal_particles[bank.goal_traj[i]])
+        # batched calls share geomloss's diameter estimate: ~1e-3 relative from per-pair calls
+        assert np.isclose(bank.emd[i], float(sinkhorn_distance(x, y, **loss_kwargs(loss))), rtol=5e-3)
+    assert bank.emd.min() >= 0 and bank.emd.std() > 0
+    stamp = (tmp_path / "bank.npz").stat().st_mtime_ns
+    again = build_reward_bank(ds, trajs, 12, loss, seed=0, cache=tmp_path / "bank.npz")
+    assert (tmp_path / "bank.npz").stat().st_mtime_ns == stamp  # loaded, not recomputed
+    np.testing.assert_array_equal(again.emd, bank.emd)
+    other = build_reward_bank(ds, trajs, 6, loss, seed=0, cache=tmp_path / "bank.npz")  # other settings: recomputed
+    assert len(other) == 6
+
+    cfg = TrainConfig(vae_epochs=1, skill_epochs=2, bc_epochs=0, batch_size=8, vae_batch_size=16, n_buffer_neg=16,
+                      n_random_neg=16, head_hidden=(32,), tensorboard=False, progress=False, reward_relabel_p=0.5,
+                      reward_bank_pairs=40, reward_bank_val_pairs=8, val_fraction=0.5, stage="all")
+    m = train_run(tmp_path / "d", tmp_path / "run", cfg)
+    assert m["reward_bank_pairs"] == 40 and np.isfinite(m["reward_rmse_relabelled"])
+    assert (tmp_path / "run" / "reward_bank_train.npz").is_file()
+    # Without relabelling the held-out relabelled metric is still reported (same val bank).
+    m0 = train_run(tmp_path / "d", tmp_path / "run0", dataclasses.replace(cfg, reward_relabel_p=0.0))
+    assert "reward_bank_pairs" not in m0 and np.isfinite(m0["reward_rmse_relabelled"])
+    assert not (tmp_path / "run0" / "reward_bank_train.npz").exists()
+    # Data without particles: a clear error when relabelling is asked for.
+    make_synthetic_dataset(tmp_path / "old", n_traj=3, T=3, seed=0)
+    with pytest.raises(ValueError, match="particles"):
+        train_run(tmp_path / "old", tmp_path / "run_old", cfg)
+    with pytest.raises(ValueError, match="reward_relabel_p"):
+        TrainConfig(reward_relabel_p=2.0)

@@ -68,6 +68,9 @@ class DemoDataset:
         task: task name.
         manifest_digest: SHA-256 of the manifest (identifies the data in checkpoints).
         train_idx, val_idx: trajectory indices of the split.
+        particles: per trajectory, float32 (T_i+1, N_i, 3) dough particles of its frames, metres,
+            or None (files from before the generator stored them).
+        goal_particles: per trajectory, float32 (M_i, 3) goal particles, metres, or None.
     """
 
     rgb: np.ndarray
@@ -90,6 +93,8 @@ class DemoDataset:
     manifest_digest: str
     train_idx: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     val_idx: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    particles: list = field(default_factory=list)
+    goal_particles: list = field(default_factory=list)
 
     @property
     def n_traj(self) -> int:
@@ -105,6 +110,13 @@ class DemoDataset:
     def n_tools(self) -> int:
         """Number of actuated tools."""
         return len(self.action_tools)
+
+    def has_particles(self, traj: np.ndarray) -> np.ndarray:
+        """The trajectories of ``traj`` whose files hold frame and goal particles."""
+        traj = np.asarray(traj, np.int64)
+        ok = [i for i in traj if i < len(self.particles) and self.particles[i] is not None
+              and self.goal_particles[i] is not None]
+        return np.asarray(ok, np.int64)
 
     def frames_of(self, traj: np.ndarray, transitions_only: bool = False) -> np.ndarray:
         """Frame indices of the given trajectories (all frames, or only those with an action)."""
@@ -169,6 +181,7 @@ class DemoDataset:
             tool_id=tool_id, metas=[tr.meta for tr in trajs], files=names,
             action_tools=tuple(first.action_tools),
             action_slices={k: (int(v[0]), int(v[1])) for k, v in first.action_slices.items()},
-            task=first.task, manifest_digest=manifest.digest())
+            task=first.task, manifest_digest=manifest.digest(),
+            particles=[tr.particles for tr in trajs], goal_particles=[tr.goal_particles for tr in trajs])
         ds.train_idx, ds.val_idx = split_by_trajectory(tool_id, val_fraction, split_seed)
         return ds

@@ -129,8 +129,22 @@ def _distance(p: np.ndarray, g: np.ndarray) -> float:
     return float(np.linalg.norm((p - g) / np.array([64.0, 64.0, 24.0, 12.0])))
 
 
+#: Metres per synthetic pixel when the blob is turned into particles.
+_PARTICLE_SCALE = 0.005
+
+
+def blob_particles(params: np.ndarray, n: int = 64) -> np.ndarray:
+    """float32 (n, 3) "dough particles" of blob params (4,): fixed points of the unit disk stretched
+    to the blob's ellipse, metres (x = column, y = row, z = a fixed 1 cm spread)."""
+    u = np.random.default_rng(7).uniform(-1.0, 1.0, (4 * n, 3))
+    u = u[(u[:, 0] ** 2 + u[:, 1] ** 2) < 1.0][:n]
+    cx, cy, rx, ry = (float(v) for v in params)
+    return (np.stack([cx + rx * u[:, 0], cy + ry * u[:, 1], 2.0 * u[:, 2]], 1) * _PARTICLE_SCALE).astype(np.float32)
+
+
 def make_synthetic_trajectory(tools: Sequence[str], skill: str, config_index: int, T: int, seed: int,
-                              image_size: int = 64, split: str = "train", reset_frames: int = 3) -> Trajectory:
+                              image_size: int = 64, split: str = "train", reset_frames: int = 3,
+                              particles: bool = False) -> Trajectory:
     """One synthetic demo of ``skill`` (a tool name) on configuration ``config_index``.
 
     Args:
@@ -142,6 +156,7 @@ def make_synthetic_trajectory(tools: Sequence[str], skill: str, config_index: in
         image_size: H = W.
         split: configuration split name.
         reset_frames: length R of the fake reset motion.
+        particles: also store per-frame and goal particles (:func:`blob_particles`).
     """
     tools = tuple(tools)
     unknown = [t for t in tools if t not in SYNTHETIC_TOOL_DIMS]
@@ -162,8 +177,9 @@ def make_synthetic_trajectory(tools: Sequence[str], skill: str, config_index: in
     tool_xy = tool_home.copy()
     params = start.copy()
     lo, hi = slices[skill]
-    rgbs, depths, states, acts, emds = [], [], [], [], []
+    rgbs, depths, states, acts, emds, parts = [], [], [], [], [], []
     for t in range(T + 1):
+        parts.append(blob_particles(params))
         tool_xy[k_skill] = params[:2] - np.array([0.0, params[3] + 3.0], np.float32) if t > 0 else tool_home[k_skill]
         rgb, depth = _render(params, tool_xy, tools, image_size)
         rgbs.append(rgb)
@@ -202,12 +218,13 @@ def make_synthetic_trajectory(tools: Sequence[str], skill: str, config_index: in
         reset_rgb=np.stack(reset_rgb) if reset_rgb else np.zeros((0, H, H, 3), np.uint8),
         reset_depth=np.stack(reset_depth) if reset_depth else np.zeros((0, H, H), np.float32),
         reset_tool_states=np.stack(reset_states) if reset_states else np.zeros((0, K, TOOL_STATE_DIM), np.float32),
-        meta=meta)
+        meta=meta, particles=np.stack(parts) if particles else None,
+        goal_particles=blob_particles(goal) if particles else None)
 
 
 def make_synthetic_dataset(directory: str | os.PathLike, n_traj: int, T: int = 50,
                            tools: Sequence[str] = ("rolling_pin", "spatula"), seed: int = 0,
-                           image_size: int = 64, compress: bool = False) -> Manifest:
+                           image_size: int = 64, compress: bool = False, particles: bool = False) -> Manifest:
     """Write a synthetic dataset: ``n_traj`` configurations, each demonstrated with every tool.
 
     Args:
@@ -219,6 +236,7 @@ def make_synthetic_dataset(directory: str | os.PathLike, n_traj: int, T: int = 5
         seed: dataset seed (same seed, same bytes).
         image_size: image side H = W.
         compress: write compressed ``.npz`` files.
+        particles: store per-frame and goal particles (for the relabelled reward bank).
 
     Returns:
         The dataset's manifest.
@@ -230,7 +248,7 @@ def make_synthetic_dataset(directory: str | os.PathLike, n_traj: int, T: int = 5
                       sim_profile="synthetic", config_hash="synthetic")
     for i in range(n_traj):
         for tool in tools:
-            traj = make_synthetic_trajectory(tools, tool, i, T, seed, image_size)
+            traj = make_synthetic_trajectory(tools, tool, i, T, seed, image_size, particles=particles)
             name = trajectory_filename(traj.meta.split, i, tool)
             sha = write_trajectory(d / name, traj, compress=compress)
             m.add(name, sha, (d / name).stat().st_size, traj.meta, traj.horizon)

@@ -22,9 +22,15 @@ key                    dtype, shape     meaning
 ``reset_rgb``          uint8 (R,H,W,3)  tool reset motion after the skill (observations)
 ``reset_depth``        float32 (R,H,W)  reset motion depth
 ``reset_tool_states``  float32 (R,K,8)  reset motion tool states
+``particles``          float32 (T+1,N,3)  optional: dough particles of each observation, metres
+``goal_particles``     float32 (M,3)    optional: the goal's dough particles, metres
 ``meta_json``          uint8 (n,)       UTF-8 JSON of :class:`TrajectoryMeta`
 ``checksum``           uint8 (64,)      hex SHA-256 of every other entry (see :func:`content_digest`)
 =====================  ===============  =============================================================
+
+The two optional particle entries (written by the generator since session 7; older files lack them
+and read back with ``None``) let training recompute the Sinkhorn distance of any observation to
+any goal: the reward predictor's relabelled goals (``train.reward_bank``).
 
 The gap-or-spin slot holds the finger gap (m) for grippers, the accumulated spin angle (rad) for
 rolling pins and 0 otherwise.
@@ -64,6 +70,8 @@ TOOL_STATE_DIM = 8
 
 _ARRAY_KEYS = ("rgb", "depth", "actions", "action_mask", "tool_states", "rewards", "emd",
                "goal_rgb", "goal_depth", "reset_rgb", "reset_depth", "reset_tool_states")
+#: Entries a file may lack (older generators); they read back as None.
+_OPTIONAL_KEYS = ("particles", "goal_particles")
 
 
 class CorruptTrajectoryError(ValueError):
@@ -178,6 +186,8 @@ class Trajectory:
     reset_depth: np.ndarray
     reset_tool_states: np.ndarray
     meta: TrajectoryMeta
+    particles: np.ndarray | None = None
+    goal_particles: np.ndarray | None = None
 
     @property
     def horizon(self) -> int:
@@ -185,8 +195,10 @@ class Trajectory:
         return int(self.actions.shape[0])
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The array entries by key."""
-        return {k: getattr(self, k) for k in _ARRAY_KEYS}
+        """The array entries by key (the optional ones only when present)."""
+        out = {k: getattr(self, k) for k in _ARRAY_KEYS}
+        out.update({k: getattr(self, k) for k in _OPTIONAL_KEYS if getattr(self, k) is not None})
+        return out
 
     def validate(self) -> None:
         """Check dtypes and mutually consistent shapes.
@@ -218,10 +230,15 @@ class Trajectory:
         for k, shape in shapes.items():
             if a[k].shape != shape:
                 raise ValueError(f"{k}: shape {a[k].shape}, expected {shape}")
+        if "particles" in a and (a["particles"].ndim != 3 or a["particles"].shape[0] != T + 1
+                                 or a["particles"].shape[2] != 3):
+            raise ValueError(f"particles: shape {a['particles'].shape}, expected ({T + 1}, N, 3)")
+        if "goal_particles" in a and (a["goal_particles"].ndim != 2 or a["goal_particles"].shape[1] != 3):
+            raise ValueError(f"goal_particles: shape {a['goal_particles'].shape}, expected (M, 3)")
         if A != self.meta.action_dim:
             raise ValueError(f"actions have {A} dims but meta.action_slices imply {self.meta.action_dim}")
-        for k in ("actions", "action_mask", "tool_states", "rewards", "emd", "reset_tool_states"):
-            if not np.all(np.isfinite(a[k])):
+        for k in ("actions", "action_mask", "tool_states", "rewards", "emd", "reset_tool_states", *_OPTIONAL_KEYS):
+            if k in a and not np.all(np.isfinite(a[k])):
                 raise ValueError(f"{k}: contains non-finite values")
 
 
@@ -348,7 +365,11 @@ def read_trajectory(path: str | os.PathLike, expected_sha256: str | None = None)
         raise CorruptTrajectoryError(path, f"bad metadata: {e}") from e
     if meta.format_version != FORMAT_VERSION:
         raise CorruptTrajectoryError(path, f"format version {meta.format_version}, reader expects {FORMAT_VERSION}")
-    traj = Trajectory(meta=meta, **{k: entries[k] for k in _ARRAY_KEYS})
+    unknown = sorted(set(entries) - set(_ARRAY_KEYS) - set(_OPTIONAL_KEYS))
+    if unknown:
+        raise CorruptTrajectoryError(path, f"unknown entries {unknown}")
+    traj = Trajectory(meta=meta, **{k: entries[k] for k in _ARRAY_KEYS},
+                      **{k: entries.get(k) for k in _OPTIONAL_KEYS})
     try:
         traj.validate()
     except ValueError as e:

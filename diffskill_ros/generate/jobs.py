@@ -168,7 +168,8 @@ def make_demo(job: Job, chash: str):
         actions=res.actions.astype(np.float32), action_mask=res.mask.astype(np.float32),
         tool_states=np.stack(tstates).astype(np.float32), rewards=(-emd[1:]).astype(np.float32),
         emd=emd, goal_rgb=goal_rgb.astype(np.uint8), goal_depth=goal_depth.astype(np.float32),
-        reset_rgb=rm.rgb, reset_depth=rm.depth, reset_tool_states=rm.tool_states, meta=meta)
+        reset_rgb=rm.rgb, reset_depth=rm.depth, reset_tool_states=rm.tool_states, meta=meta,
+        particles=np.stack(parts).astype(np.float32), goal_particles=np.asarray(conf.goal_particles, np.float32))
 
 
 def run_job(job: Job, chash: str) -> dict:

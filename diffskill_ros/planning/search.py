@@ -97,6 +97,7 @@ class PlanResult:
                 "planning_time_s": self.planning_time_s, "planning_s_per_sequence": self.time_per_sequence_s,
                 "dtype": self.dtype, "latents": self.latents.tolist(),
                 "sequences": [{"skills": [names[k] for k in s.tools], "score": s.score,
+                               "feasibility": [float(f) for f in s.feasibility], "predicted_reward": s.reward,
                                "planning_time_s": s.planning_time_s} for s in self.sequences]}
 
 

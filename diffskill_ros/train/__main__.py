@@ -44,6 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal-recon-p", type=float, default=d.goal_recon_p,
                    help="probability of training a policy on its goal's VAE reconstruction, as the planner's "
                         f"decoded subgoals look (default {d.goal_recon_p})")
+    p.add_argument("--reward-relabel-p", type=float, default=d.reward_relabel_p,
+                   help="fraction of reward samples whose goal is another demo's, with the Sinkhorn distance "
+                        f"recomputed from stored particles (default {d.reward_relabel_p}: own goals only)")
+    p.add_argument("--reward-bank-pairs", type=int, default=d.reward_bank_pairs,
+                   help=f"relabelled reward pairs computed once per run (default {d.reward_bank_pairs})")
     p.add_argument("--max-trajectories", type=int, default=None, help="use only the first n files")
     p.add_argument("--threads", type=int, default=d.num_threads, help=f"torch CPU threads (default {d.num_threads})")
     p.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard events")
@@ -63,7 +68,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         vae_epochs=ep(a.vae_epochs, d.vae_epochs), skill_epochs=ep(a.skill_epochs, d.skill_epochs),
         bc_epochs=ep(a.bc_epochs, d.bc_epochs), vae_batch_size=a.vae_batch_size, batch_size=a.batch_size, lr=a.lr,
         n_buffer_neg=a.n_buffer_neg, n_random_neg=a.n_random_neg, head_hidden=a.head_hidden,
-        policy_strides=a.policy_strides, goal_recon_p=a.goal_recon_p, max_trajectories=a.max_trajectories, num_threads=a.threads,
+        policy_strides=a.policy_strides, goal_recon_p=a.goal_recon_p,
+        reward_relabel_p=a.reward_relabel_p, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories, num_threads=a.threads,
         tensorboard=not a.no_tensorboard, progress=not a.no_progress)
 
 

@@ -33,6 +33,14 @@ class TrainConfig:
             reconstruction decode(encode(goal)) (not in the reference). At planning time the
             policies see decoded subgoals, which are blurrier than the sharp goals of the demos;
             training on both closes that gap. 0 trains on the demos' images only.
+        reward_relabel_p: fraction of each reward batch drawn from the relabelled-goal bank
+            (``train.reward_bank``: demo frames paired with other trajectories' goals, their
+            Sinkhorn distance recomputed from the stored particles; not in the reference, which
+            trains on each frame's own goal only). 0 = the reference's targets only.
+        reward_bank_pairs: pairs in the training bank (~70 ms of Sinkhorn each on one thread;
+            computed once per run and cached in the run directory).
+        reward_bank_val_pairs: pairs in the held-out bank (metric ``reward_rmse_relabelled``,
+            reported whenever the data holds particles, whatever ``reward_relabel_p``).
         w_action, w_done, w_feasibility, w_reward: loss weights (1, 1, 10, 1).
         head_hidden: feasibility / reward MLP sizes (reference 3 x 1024).
         policy_strides: strides of the policy's four 3 x 3 convs (reference 2, 1, 1, 1).
@@ -59,6 +67,9 @@ class TrainConfig:
     n_random_neg: int = 256
     latent_noise: float = 0.01
     goal_recon_p: float = 0.0
+    reward_relabel_p: float = 0.0
+    reward_bank_pairs: int = 4000
+    reward_bank_val_pairs: int = 512
     w_action: float = 1.0
     w_done: float = 1.0
     w_feasibility: float = 10.0
@@ -81,7 +92,11 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_buffer_neg < 0 or self.n_random_neg < 0 or self.n_buffer_neg + self.n_random_neg == 0:
             raise ValueError("need n_buffer_neg + n_random_neg > 0 (both >= 0)")
-        for name in ("hindsight_p", "goal_recon_p"):
+        if self.reward_bank_pairs < 0 or self.reward_bank_val_pairs < 0:
+            raise ValueError("reward_bank_pairs and reward_bank_val_pairs must be >= 0")
+        if self.reward_relabel_p > 0 and self.reward_bank_pairs == 0:
+            raise ValueError("reward_relabel_p > 0 needs reward_bank_pairs > 0")
+        for name in ("hindsight_p", "goal_recon_p", "reward_relabel_p"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.lr <= 0 or self.latent_noise < 0:

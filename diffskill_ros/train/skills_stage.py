@@ -21,6 +21,7 @@ from diffskill_ros.models.skill_set import SkillModels
 from diffskill_ros.train.config import TrainConfig
 from diffskill_ros.train.logs import RunLogger
 from diffskill_ros.train.prepared import PreparedData
+from diffskill_ros.train.reward_bank import RewardBank, build_reward_bank
 from diffskill_ros.train.sampling import (
     TRAJ_GOAL, PolicyBatch, feasibility_weights, sample_feasibility_batch, sample_frames, sample_policy_batch,
 )
@@ -107,8 +108,9 @@ class _Sampler:
     """Draws the stage-2 batches of one split."""
 
     def __init__(self, data: PreparedData, cfg: TrainConfig, split: str, rng: np.random.Generator,
-                 lat: _Latents, n: int, recon: _Reconstructions | None = None) -> None:
+                 lat: _Latents, n: int, recon: _Reconstructions | None = None, bank: RewardBank | None = None) -> None:
         self.data, self.cfg, self.rng, self.lat, self.n, self.recon = data, cfg, rng, lat, n, recon
+        self.bank = bank
         self.tool_trajs = [data.tool_trajs(k, split) for k in range(data.ds.n_tools)]
         self.all_trajs = data.split_trajs(split)
         nb, nr = cfg.n_buffer_neg, cfg.n_random_neg
@@ -133,9 +135,18 @@ class _Sampler:
         return z_t, z_g
 
     def reward(self, noisy: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        tr, frame = sample_frames(self.data.index, self.all_trajs, self.n, self.rng)
-        return (self.lat.get(frame, noisy=noisy), self.lat.get(tr, goals=True, noisy=noisy),
-                self.data.reward_target[torch.from_numpy(frame)])
+        """(z_t, z_g, normalised target): own-goal samples, plus ``reward_relabel_p`` of them from the bank."""
+        n_bank = 0
+        if self.bank is not None and self.cfg.reward_relabel_p > 0:
+            n_bank = int(self.rng.binomial(self.n, self.cfg.reward_relabel_p))
+        tr, frame = sample_frames(self.data.index, self.all_trajs, self.n - n_bank, self.rng)
+        target = self.data.reward_target[torch.from_numpy(frame)]
+        if n_bank:
+            b = self.rng.integers(0, len(self.bank), n_bank)
+            frame, tr = np.concatenate([frame, self.bank.frame[b]]), np.concatenate([tr, self.bank.goal_traj[b]])
+            bank_t = self.data.norm.reward_to_normalized(-self.bank.emd[b]).astype(np.float32)
+            target = torch.cat([target, torch.from_numpy(bank_t)])
+        return self.lat.get(frame, noisy=noisy), self.lat.get(tr, goals=True, noisy=noisy), target
 
 
 def _step_losses(models: SkillModels, data: PreparedData, s: _Sampler, batches: dict, cfg: TrainConfig) -> dict:
@@ -155,18 +166,52 @@ def _total(losses: dict, cfg: TrainConfig) -> torch.Tensor:
     return sum(w[name.split("_")[0]] * v for name, v in losses.items())
 
 
+def reward_banks(data: PreparedData, cfg: TrainConfig, run_dir=None) -> tuple[RewardBank | None, RewardBank | None]:
+    """(train bank or None, val bank or None) of relabelled reward pairs (``train.reward_bank``).
+
+    The train bank is built only when ``cfg.reward_relabel_p > 0``; the val bank whenever the data
+    holds particles (so runs with and without relabelling report the same held-out metric).
+    Both are cached in ``run_dir`` (keyed by data, trajectories, count, seed and metric).
+    """
+    from pathlib import Path
+
+    from diffskill_ros.config import LossConfig
+    from diffskill_ros.tasks import load_task
+    ds = data.ds
+    try:
+        loss = load_task(ds.task).loss
+    except (KeyError, ValueError, FileNotFoundError):  # synthetic data: the default metric
+        loss = LossConfig()
+    run = Path(run_dir) if run_dir is not None else None
+    train_t, val_t = ds.has_particles(data.split_trajs("train")), ds.has_particles(data.split_trajs("val"))
+    train = val = None
+    if cfg.reward_relabel_p > 0:
+        if train_t.size < 2:
+            raise ValueError(f"reward_relabel_p > 0 needs demos with stored particles; {ds.n_traj} trajectories, "
+                             f"{train_t.size} training ones with particles (regenerate the dataset)")
+        train = build_reward_bank(ds, train_t, cfg.reward_bank_pairs, loss, cfg.seed,
+                                  run / "reward_bank_train.npz" if run else None, cfg.progress)
+    if val_t.size >= 2 and cfg.reward_bank_val_pairs > 0:
+        val = build_reward_bank(ds, val_t, cfg.reward_bank_val_pairs, loss, cfg.seed + 1,
+                                run / "reward_bank_val.npz" if run else None, cfg.progress)
+    return train, val
+
+
 def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logger: RunLogger) -> dict[str, float]:
     """Train policies, feasibility and reward in place (best val weights per module loaded at the end)."""
+    bank, val_bank = reward_banks(data, cfg, logger.path.parent)
     torch.manual_seed(cfg.seed + 2)
     gen = torch.Generator().manual_seed(cfg.seed + 3)
     zf, zg = cache_latents(models, data)
     lat = _Latents(zf, zg, cfg.latent_noise, gen)
     recon = _Reconstructions(reconstruct(models, zf), reconstruct(models, zg)) if cfg.goal_recon_p > 0 else None
     K = data.ds.n_tools
-    train_s = _Sampler(data, cfg, "train", np.random.default_rng([cfg.seed, 3]), lat, cfg.batch_size, recon)
+    train_s = _Sampler(data, cfg, "train", np.random.default_rng([cfg.seed, 3]), lat, cfg.batch_size, recon, bank)
     val_gen = torch.Generator().manual_seed(cfg.seed + 4)
     val_lat = _Latents(zf, zg, 0.0, val_gen)
-    val_s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 4]), val_lat, _VAL_N, recon)
+    # With relabelling on, the reward head is also selected on relabelled held-out pairs.
+    val_s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 4]), val_lat, _VAL_N, recon,
+                     val_bank if cfg.reward_relabel_p > 0 else None)
     val_batches = {**{f"pol{k}": val_s.policy(k) for k in range(K)},
                    **{f"feas{k}": val_s.feasibility(k, noisy=False) for k in range(K)}, "reward": val_s.reward(False)}
     for m in models.vae.parameters():
@@ -213,17 +258,28 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
                         best_state[key] = state[key].detach().clone()
     models.load_state_dict(best_state)
     wall = time.perf_counter() - t0
-    out = evaluate_skills(models, data, lat, cfg, recon)
+    out = evaluate_skills(models, data, lat, cfg, recon, val_bank)
+    if bank is not None:
+        out["reward_bank_pairs"] = len(bank)
     out.update({"skills_wall_s": wall, "skills_samples_per_s": n_samples / max(wall, 1e-9)})
     return out
 
 
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation of two 1-D arrays (no ties handling beyond argsort order)."""
+    if a.size < 2:
+        return float("nan")
+    ra, rb = np.argsort(np.argsort(a)).astype(np.float64), np.argsort(np.argsort(b)).astype(np.float64)
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
 @torch.no_grad()
 def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg: TrainConfig,
-                    recon: _Reconstructions | None = None) -> dict[str, float]:
+                    recon: _Reconstructions | None = None, val_bank: RewardBank | None = None) -> dict[str, float]:
     """Held-out metrics: per-tool action MSE / done accuracy (original goals; with ``recon``, the
     action MSE on reconstructed goals too), feasibility accuracy on positives, buffer and random
-    negatives, reward MSE in Sinkhorn units."""
+    negatives, reward MSE in Sinkhorn units on own goals and (with ``val_bank``) on other
+    held-out trajectories' goals, plus the rank correlation that sequence choice depends on."""
     models.eval()
     noiseless = _Latents(lat.frames, lat.goals, 0.0, torch.Generator().manual_seed(cfg.seed + 5))
     s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 5]), noiseless, _VAL_N)
@@ -258,5 +314,12 @@ def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg:
     out["reward_mse"] = float(F.mse_loss(pred, true))
     out["reward_rmse"] = out["reward_mse"] ** 0.5
     out["reward_target_std"] = float(true.std()) if true.numel() > 1 else 0.0
+    if val_bank is not None and len(val_bank):
+        pred = models.reward_value(noiseless.get(val_bank.frame, noisy=False),
+                                   noiseless.get(val_bank.goal_traj, goals=True, noisy=False))
+        true = torch.from_numpy(-val_bank.emd)
+        out["reward_rmse_relabelled"] = float(F.mse_loss(pred, true)) ** 0.5
+        out["reward_target_std_relabelled"] = float(true.std()) if true.numel() > 1 else 0.0
+        out["reward_spearman_relabelled"] = _spearman(pred.numpy(), true.numpy())
     out["feas_acc"] = float(np.mean([out[f"feas_acc/{n}"] for n in names]))
     return out
