@@ -127,3 +127,14 @@ def test_fingerprint_follows_the_weights_a_method_loads(tiny_models, tmp_path):
     ckpt["weights"]["skills"] = "1" * 64
     (models / "checkpoint.json").write_text(json.dumps(ckpt))
     assert ds.fingerprint() != before[0]
+
+
+def test_plan_counts_groups_plans_by_stage():
+    from diffskill_ros.evaluation.report import plan_counts
+    rows = [{"stage": "a->b", "plan": {"skills": ["spatula", "rolling_pin"]}, "normalized_improvement": 0.8},
+            {"stage": "a->b", "plan": {"skills": ["spatula", "rolling_pin"]}, "normalized_improvement": 0.6},
+            {"stage": "a->b", "plan": {"skills": ["spatula", "spatula"]}, "normalized_improvement": 0.1},
+            {"stage": "a->c", "plan": None, "normalized_improvement": 0.5}]
+    lines = plan_counts(rows).splitlines()[2:]
+    assert lines == ["| a->b | spatula -> rolling_pin | 2 | 0.700 |", "| a->b | spatula -> spatula | 1 | 0.100 |",
+                     "| a->c | - | 1 | 0.500 |"]

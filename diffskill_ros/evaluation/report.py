@@ -60,6 +60,22 @@ def per_config_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def plan_counts(rows: Sequence[dict[str, Any]]) -> str:
+    """Markdown: how often each tool sequence was chosen per configuration stage, with its mean NI.
+
+    The planner's choice is the first thing to check when a method underperforms (e.g. a
+    LiftSpread plan without the rolling pin cannot flatten the dough).
+    """
+    groups: dict[tuple[str, str], list[float]] = {}
+    for r in rows:
+        plan = " -> ".join((r.get("plan") or {}).get("skills", [])) or "-"
+        groups.setdefault((r["stage"], plan), []).append(float(r["normalized_improvement"]))
+    out = ["| stage | plan | episodes | NI mean |", "|---|---|---|---|"]
+    for (stage, plan), nis in sorted(groups.items()):
+        out.append(f"| {stage} | {plan} | {len(nis)} | {np.mean(nis):.3f} |")
+    return "\n".join(out)
+
+
 def write_run(out: Path, task: str, method: str, rows: list[dict[str, Any]], meta: dict[str, Any]) -> dict[str, Any]:
     """Write ``<out>/<task>_<method>.{json,md}`` and merge into ``<out>/summary.json`` + ``table.md``.
 
@@ -74,7 +90,8 @@ def write_run(out: Path, task: str, method: str, rows: list[dict[str, Any]], met
     agg = aggregate(rows)
     doc = {"task": task, "method": method, **agg, "meta": meta, "episodes": rows}
     put(f"{task}_{method}.json", json.dumps(doc, indent=1, default=json_default))
-    put(f"{task}_{method}.md", f"# {task} / {method}\n\n{_cell(agg)}\n\n{per_config_table(rows)}\n")
+    put(f"{task}_{method}.md", f"# {task} / {method}\n\n{_cell(agg)}\n\n{per_config_table(rows)}\n\n"
+                                 f"## Plans chosen\n\n{plan_counts(rows)}\n")
     path = out / "summary.json"
     try:
         summary = json.loads(path.read_text())
