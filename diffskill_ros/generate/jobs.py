@@ -16,7 +16,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from diffskill_ros.config import to_dict
 
@@ -107,6 +106,8 @@ def make_demo(job: Job, chash: str):
     Returns:
         ``data.trajectory.Trajectory``.
     """
+    import torch
+
     from diffskill_ros.data.trajectory import Trajectory, TrajectoryMeta
     from diffskill_ros.losses import ShapeMetric
     from diffskill_ros.tasks.generators import make_configuration
@@ -178,6 +179,8 @@ def run_job(job: Job, chash: str) -> dict:
     Returns:
         {'file', 'ok', 'normalized_improvement', 'wall_time_s', 'error'}.
     """
+    import torch  # here, not at import: ``generate --help`` should not load torch
+
     from diffskill_ros.data.manifest import record_trajectory
     from diffskill_ros.data.trajectory import write_trajectory
 
