@@ -38,6 +38,9 @@ def test_generate_files_load_back_resume_and_report(tmp_path):
         assert t.meta.skill == "spatula" and t.meta.sim_profile == "tiny"
         np.testing.assert_allclose(t.rewards, -t.emd[1:])
         assert t.reset_rgb.shape[0] <= 20 and np.isfinite(t.meta.normalized_improvement)
+        # every frame's particles and the goal's are stored (the reward bank's input)
+        assert t.particles.shape[0] == H + 1 and t.particles.shape[2] == 3 and t.goal_particles.shape[1] == 3
+        assert not np.array_equal(t.particles[0], t.particles[-1])
     # resume: nothing to do; a corrupt file and a temp leftover are redone / removed
     assert _gen(out, 2, 1)["skipped"] == 2
     (out / files[1]).write_bytes(b"garbage")
