@@ -242,6 +242,12 @@ def test_reward_bank_distances_cache_and_relabelled_training(tmp_path):
     m0 = train_run(tmp_path / "d", tmp_path / "run0", dataclasses.replace(cfg, reward_relabel_p=0.0))
     assert "reward_bank_pairs" not in m0 and np.isfinite(m0["reward_rmse_relabelled"])
     assert not (tmp_path / "run0" / "reward_bank_train.npz").exists()
+    # The bank has its own random stream: only the reward head differs between the two runs.
+    wa = load_skill_models(tmp_path / "run", parts=("vae", "skills")).state_dict()
+    wb = load_skill_models(tmp_path / "run0", parts=("vae", "skills")).state_dict()
+    for prefix in ("vae.", "policies.", "feasibility."):
+        assert all(torch.equal(wa[k], wb[k]) for k in wa if k.startswith(prefix)), prefix
+    assert not all(torch.equal(wa[k], wb[k]) for k in wa if k.startswith("reward."))
     # Data without particles: a clear error when relabelling is asked for.
     make_synthetic_dataset(tmp_path / "old", n_traj=3, T=3, seed=0)
     with pytest.raises(ValueError, match="particles"):

@@ -111,6 +111,9 @@ class _Sampler:
                  lat: _Latents, n: int, recon: _Reconstructions | None = None, bank: RewardBank | None = None) -> None:
         self.data, self.cfg, self.rng, self.lat, self.n, self.recon = data, cfg, rng, lat, n, recon
         self.bank = bank
+        # The bank's draws have their own stream, so runs with and without relabelling see the
+        # same policy, feasibility and own-goal batches (only which reward samples are replaced differs).
+        self.bank_rng = np.random.default_rng([cfg.seed, {"train": 0, "val": 1}.get(split, 2), 17])
         self.tool_trajs = [data.tool_trajs(k, split) for k in range(data.ds.n_tools)]
         self.all_trajs = data.split_trajs(split)
         nb, nr = cfg.n_buffer_neg, cfg.n_random_neg
@@ -135,17 +138,18 @@ class _Sampler:
         return z_t, z_g
 
     def reward(self, noisy: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(z_t, z_g, normalised target): own-goal samples, plus ``reward_relabel_p`` of them from the bank."""
-        n_bank = 0
-        if self.bank is not None and self.cfg.reward_relabel_p > 0:
-            n_bank = int(self.rng.binomial(self.n, self.cfg.reward_relabel_p))
-        tr, frame = sample_frames(self.data.index, self.all_trajs, self.n - n_bank, self.rng)
+        """(z_t, z_g, normalised target): own-goal samples, a ``reward_relabel_p`` share of them
+        replaced by bank pairs (drawn from ``bank_rng``, so the main stream is unchanged)."""
+        tr, frame = sample_frames(self.data.index, self.all_trajs, self.n, self.rng)
         target = self.data.reward_target[torch.from_numpy(frame)]
-        if n_bank:
-            b = self.rng.integers(0, len(self.bank), n_bank)
-            frame, tr = np.concatenate([frame, self.bank.frame[b]]), np.concatenate([tr, self.bank.goal_traj[b]])
-            bank_t = self.data.norm.reward_to_normalized(-self.bank.emd[b]).astype(np.float32)
-            target = torch.cat([target, torch.from_numpy(bank_t)])
+        if self.bank is not None and self.cfg.reward_relabel_p > 0:
+            sel = np.flatnonzero(self.bank_rng.random(self.n) < self.cfg.reward_relabel_p)
+            b = self.bank_rng.integers(0, len(self.bank), sel.size)
+            frame, tr = frame.copy(), tr.copy()
+            frame[sel], tr[sel] = self.bank.frame[b], self.bank.goal_traj[b]
+            target = target.clone()
+            target[torch.from_numpy(sel)] = torch.from_numpy(
+                self.data.norm.reward_to_normalized(-self.bank.emd[b]).astype(np.float32))
         return self.lat.get(frame, noisy=noisy), self.lat.get(tr, goals=True, noisy=noisy), target
 
 
