@@ -173,3 +173,18 @@ def test_workers_exit_when_the_parent_is_killed(tmp_path):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+def test_skill_iterations_override_per_skill_and_enter_the_hash(tmp_path, capsys):
+    from diffskill_ros.generate import config_hash, generate, plan_jobs
+    jobs = plan_jobs("LiftSpread", 2, ["spatula", "rolling_pin"], str(tmp_path), iterations=None,
+                     skill_iterations={"rolling_pin": 80})
+    assert [(j.index, j.skill, j.iterations) for j in jobs] == [
+        (0, "spatula", None), (0, "rolling_pin", 80), (1, "spatula", None), (1, "rolling_pin", 80)]
+    base = config_hash("LiftSpread", "cpu", "fast", None)
+    assert config_hash("LiftSpread", "cpu", "fast", None, None, {}) == base  # old datasets keep their hash
+    assert config_hash("LiftSpread", "cpu", "fast", None, None, {"rolling_pin": 80}) != base
+    with pytest.raises(ValueError, match="knife"):
+        generate("LiftSpread", 1, tmp_path / "x", skills=["spatula"], skill_iterations={"knife": 5}, workers=0)
+    assert cli_main(["--task", "LiftSpread", "--configs", "1", "--skill-iters", "rolling_pin=x"]) == 2
+    assert "SKILL=N" in capsys.readouterr().err

@@ -23,7 +23,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 from diffskill_ros.generate.jobs import GENERATOR_VERSION, Job, config_hash, get_env, make_demo, run_job
 
@@ -39,9 +39,15 @@ def default_skills(task_name: str) -> list[str]:
 
 def plan_jobs(task: str, configs: int, skills: Sequence[str], out: str, profile: str = "cpu", preset: str = "fast",
               iterations: int | None = None, split: str = "train", seed: int = 0, start: int = 0,
-              torch_threads: int | None = 1, progress: bool = False, horizon: int | None = None) -> list[Job]:
-    """All jobs of a dataset, configuration-major (config 0 every skill, then config 1, ...)."""
-    return [Job(task, split, i, seed, s, profile, preset, iterations, str(out), torch_threads, progress, horizon)
+              torch_threads: int | None = 1, progress: bool = False, horizon: int | None = None,
+              skill_iterations: Mapping[str, int] | None = None) -> list[Job]:
+    """All jobs of a dataset, configuration-major (config 0 every skill, then config 1, ...).
+
+    ``skill_iterations`` (skill -> Adam iterations) overrides ``iterations`` for those skills.
+    """
+    per = dict(skill_iterations or {})
+    return [Job(task, split, i, seed, s, profile, preset, per.get(s, iterations), str(out), torch_threads, progress,
+                horizon)
             for i in range(start, start + configs) for s in skills]
 
 
@@ -113,7 +119,7 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
              workers: int | None = None, profile: str = "cpu", preset: str = "fast", iterations: int | None = None,
              split: str = "train", seed: int = 0, start: int = 0, ray_address: str | None = None,
              progress: bool = True, log: Callable[[str], None] | None = None, horizon: int | None = None,
-             torch_threads: int | None = 1) -> dict:
+             torch_threads: int | None = 1, skill_iterations: Mapping[str, int] | None = None) -> dict:
     """Generate (or resume) a demonstration dataset.
 
     Args:
@@ -131,6 +137,9 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
         log: line logger (default: stderr).
         horizon: action steps per demo (default: the task's, 50).
         torch_threads: torch threads per job (default 1 everywhere: files do not depend on the mode).
+        skill_iterations: skill -> Adam iterations for those skills (e.g. {'rolling_pin': 80}: at 30
+            iterations half of LiftSpread's rolling-pin demos never touch the dough, RESULTS.md
+            session 7); part of the dataset's config hash.
 
     Returns:
         {'out', 'total', 'skipped', 'done', 'failed', 'errors', 'wall_s'}.
@@ -142,7 +151,10 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
     out = str(Path(out))
     skills = list(skills or default_skills(task))
-    chash = config_hash(task, profile, preset, iterations, horizon)
+    unknown = sorted(set(skill_iterations or {}) - set(skills))
+    if unknown:
+        raise ValueError(f"skill_iterations names skills {unknown} that this run does not demonstrate ({skills})")
+    chash = config_hash(task, profile, preset, iterations, horizon, skill_iterations)
     Manifest.open(out, task=task, generator_version=GENERATOR_VERSION, sim_profile=profile, config_hash=chash)
     scan = reconcile(out)
     if scan.corrupt or scan.temp_files or scan.unlisted:
@@ -153,7 +165,8 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
         workers = os.cpu_count() or 1
     in_process = ray_address is None and workers <= 0
     jobs_all = plan_jobs(task, configs, skills, out, profile, preset, iterations, split, seed, start,
-                         torch_threads=torch_threads, progress=progress and in_process, horizon=horizon)
+                         torch_threads=torch_threads, progress=progress and in_process, horizon=horizon,
+                         skill_iterations=skill_iterations)
     todo = [j for j in jobs_all if not manifest.is_finished(out, j.filename)]
     skipped = len(jobs_all) - len(todo)
     if skipped:

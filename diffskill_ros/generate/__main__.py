@@ -27,6 +27,8 @@ def _gen_parser() -> argparse.ArgumentParser:
                    help=f"optimiser settings: 'fast' ({FAST_ITERATIONS} it, cosine lr) or 'reference' "
                         "(the original's 200 it, lr 0.02)")
     p.add_argument("--iters", type=int, default=None, help="Adam iterations (default: the preset's)")
+    p.add_argument("--skill-iters", nargs="+", default=None, metavar="SKILL=N",
+                   help="Adam iterations for some skills, overriding --iters for them (e.g. rolling_pin=80)")
     p.add_argument("--horizon", type=int, default=None, help="action steps per demo (default: the task's, 50)")
     p.add_argument("--split", default="train", choices=["train", "val", "test"], help="configuration split")
     p.add_argument("--start", type=int, default=0, help="first configuration index")
@@ -72,12 +74,22 @@ def main(argv: list[str] | None = None) -> int:
         if bad:
             print(f"unknown skill(s) {bad} for {a.task}; skills: {known}", file=sys.stderr)
             return 2
+    skill_iters = {}
+    for item in a.skill_iters or []:
+        name, _, n = item.partition("=")
+        if not n.isdigit() or int(n) < 1:
+            print(f"--skill-iters wants SKILL=N with N >= 1, got {item!r}", file=sys.stderr)
+            return 2
+        skill_iters[name] = int(n)
     out = a.out or f"data/{a.task}_{a.profile}"
     try:
         summary = generate(a.task, a.configs, out, skills=skills, workers=a.workers, profile=a.profile,
                            preset=a.preset, iterations=a.iters, split=a.split, seed=a.seed, start=a.start,
                            ray_address=a.ray_address, progress=not a.no_progress,
-                           horizon=a.horizon)
+                           horizon=a.horizon, skill_iterations=skill_iters or None)
+    except ValueError as e:
+        print(str(e), file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted: finished trajectories are kept; re-run the same command to resume", file=sys.stderr)
         return 130

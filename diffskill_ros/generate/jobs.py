@@ -78,8 +78,13 @@ def trajopt_config(task, job: Job):
     return preset(job.preset, task, **kw)
 
 
-def config_hash(task_name: str, profile: str, preset: str, iterations: int | None, horizon: int | None = None) -> str:
-    """SHA-256 (16 hex) of the task config, the profile, the horizon and the optimiser settings (seed excluded)."""
+def config_hash(task_name: str, profile: str, preset: str, iterations: int | None, horizon: int | None = None,
+                skill_iterations=None) -> str:
+    """SHA-256 (16 hex) of the task config, the profile, the horizon and the optimiser settings (seed excluded).
+
+    ``skill_iterations`` (skill -> iterations) enters the hash only when non-empty, so datasets
+    made without it keep their hash (and stay resumable).
+    """
     from diffskill_ros.config import PROFILES
     from diffskill_ros.tasks import load_task
     from diffskill_ros.trajopt.config import preset as make_preset
@@ -87,6 +92,8 @@ def config_hash(task_name: str, profile: str, preset: str, iterations: int | Non
     cfg = make_preset(preset, task, **({} if iterations is None else {"iterations": int(iterations)}))
     d = {"task": to_dict(task), "profile": to_dict(PROFILES[profile]), "horizon": horizon or task.horizon,
          "trajopt": {k: v for k, v in asdict(cfg).items() if k not in ("seed", "progress", "torch_threads")}}
+    if skill_iterations:
+        d["skill_iterations"] = {k: int(v) for k, v in sorted(dict(skill_iterations).items())}
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
