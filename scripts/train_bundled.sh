@@ -8,7 +8,10 @@
 # Usage: bash scripts/train_bundled.sh [TASK ...]      (default: LiftSpread GatherTransport CutRearrange)
 # Knobs (environment): CONFIGS (demo configurations per task, default 200), WORKERS (generate
 # processes, default 2), PRESET (fast|reference, default fast), EPOCHS (train epochs per stage,
-# default: TrainConfig's), EVAL_CONFIGS (test configurations, default 20), THREADS (torch, default 1).
+# default: TrainConfig's), EVAL_CONFIGS (test configurations, default 20), THREADS (torch, default 1),
+# VAE_THREADS (torch threads of the VAE stage, default THREADS), REWARD_RELABEL_P (share of reward
+# samples with relabelled goals, default 0.5; 0 = the reference's), SKILL_ITERS (e.g.
+# "rolling_pin=80": per-skill trajectory-optimiser iterations, default none).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -22,6 +25,10 @@ WORKERS=${WORKERS:-2}
 PRESET=${PRESET:-fast}
 EVAL_CONFIGS=${EVAL_CONFIGS:-20}
 THREADS=${THREADS:-1}
+VAE_THREADS=${VAE_THREADS:-$THREADS}
+REWARD_RELABEL_P=${REWARD_RELABEL_P:-0.5}
+GEN_ARGS=()
+[ -n "${SKILL_ITERS:-}" ] && read -r -a ITEMS <<< "$SKILL_ITERS" && GEN_ARGS=(--skill-iters "${ITEMS[@]}")
 EPOCH_ARGS=()
 [ -n "${EPOCHS:-}" ] && EPOCH_ARGS=(--epochs "$EPOCHS")
 
@@ -40,10 +47,17 @@ PY
   else
     # 1. demos: every single-tool skill of the task on CONFIGS training configurations
     python -m diffskill_ros.generate --task "$task" --configs "$CONFIGS" --split train \
-      --profile cpu --preset "$PRESET" --workers "$WORKERS" --out "$data" --no-progress
+      --profile cpu --preset "$PRESET" --workers "$WORKERS" --out "$data" --no-progress "${GEN_ARGS[@]}"
   fi
-  # 2. training, all stages (vae, skills, bc) into one run directory
-  python -m diffskill_ros.train --data "$data" --out "$run" --stage all --threads "$THREADS" \
+  # 2. training into one run directory: the VAE, then skills (policies, feasibility, reward), then BC.
+  # Synthetic demos hold no particles, so no relabelled reward goals for them.
+  relabel=$REWARD_RELABEL_P
+  [ "${SYNTHETIC:-0}" = "1" ] && relabel=0
+  python -m diffskill_ros.train --data "$data" --out "$run" --stage vae --threads "$VAE_THREADS" \
+    --no-progress --no-tensorboard "${EPOCH_ARGS[@]}"
+  python -m diffskill_ros.train --data "$data" --out "$run" --stage skills --threads "$THREADS" \
+    --reward-relabel-p "$relabel" --no-progress --no-tensorboard "${EPOCH_ARGS[@]}"
+  python -m diffskill_ros.train --data "$data" --out "$run" --stage bc --threads "$THREADS" \
     --no-progress --no-tensorboard "${EPOCH_ARGS[@]}"
   # 3. the bundled copy: weights + checkpoint.json (+ metrics for provenance)
   mkdir -p "models/$task"
