@@ -237,6 +237,9 @@ def test_reward_bank_distances_cache_and_relabelled_training(tmp_path):
                       reward_bank_pairs=40, reward_bank_val_pairs=8, val_fraction=0.5, stage="all")
     m = train_run(tmp_path / "d", tmp_path / "run", cfg)
     assert m["reward_bank_pairs"] == 40 and np.isfinite(m["reward_rmse_relabelled"])
+    doc = json.loads((tmp_path / "run" / "checkpoint.json").read_text())
+    assert set(doc["extra"]["train_config_by_stage"]) == {"vae", "skills", "bc"}
+    assert doc["extra"]["train_config_by_stage"]["skills"]["reward_relabel_p"] == 0.5
     assert (tmp_path / "run" / "reward_bank_train.npz").is_file()
     # Without relabelling the held-out relabelled metric is still reported (same val bank).
     m0 = train_run(tmp_path / "d", tmp_path / "run0", dataclasses.replace(cfg, reward_relabel_p=0.0))

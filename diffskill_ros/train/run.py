@@ -49,6 +49,15 @@ def model_config_for(ds: DemoDataset, cfg: TrainConfig) -> SkillModelsConfig:
         policy=PolicyConfig(action_dim=1, image_size=size, conv_strides=tuple(cfg.policy_strides)))
 
 
+def _stage_configs(run: Path) -> dict[str, Any]:
+    """``extra.train_config_by_stage`` of the run's checkpoint.json ({} if none or unreadable)."""
+    try:
+        doc = json.loads((run / CHECKPOINT_JSON).read_text())
+        return dict(doc.get("extra", {}).get("train_config_by_stage", {}))
+    except (OSError, ValueError, AttributeError):
+        return {}
+
+
 def train_run(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: TrainConfig) -> dict[str, Any]:
     """Train the stages ``cfg`` asks for and write everything into ``run_dir``.
 
@@ -89,8 +98,12 @@ def train_run(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Trai
             fn = {"vae": train_vae, "skills": train_skills, "bc": train_bc}[stage]
             target = models.vae if stage == "vae" else models
             metrics.update(fn(target, data, cfg, logger))
+            # Each stage's own settings (a run continued stage by stage keeps them all).
+            by_stage = _stage_configs(run)
+            by_stage[stage] = dataclasses.asdict(cfg)
             save_checkpoint(run, models, [stage], ds.manifest_digest,
-                            extra={"train_config": dataclasses.asdict(cfg), "metrics": metrics})
+                            extra={"train_config": dataclasses.asdict(cfg), "train_config_by_stage": by_stage,
+                                   "metrics": metrics})
             (run / METRICS_JSON).write_text(json.dumps(metrics, indent=1, sort_keys=True))
     finally:
         logger.close()
