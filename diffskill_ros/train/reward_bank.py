@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from diffskill_ros.data.dataset import DemoDataset
 from diffskill_ros.data.trajectory import atomic_write_bytes
-from diffskill_ros.losses.sinkhorn import sinkhorn_distance, subsample_indices
+from diffskill_ros.losses.sinkhorn import loss_kwargs, sinkhorn_distance, subsample_indices
 
 #: Pairs per Sinkhorn call. The tensorized backend is memory-bound: per pair, batches of 4 run
 #: ~3x faster than batches of 51 here (500 x 500 points, one thread).
@@ -80,7 +80,6 @@ def pair_distances(ds: DemoDataset, frame: np.ndarray, goal_traj: np.ndarray, lo
     without replacement, from ``np.random.default_rng([seed, pair])``); pairs with equal subsample
     sizes are batched.
     """
-    from diffskill_ros.losses.sinkhorn import loss_kwargs
     P = int(frame.size)
     xs, ys = [], []
     for i in range(P):
