@@ -188,3 +188,34 @@ def test_skill_iterations_override_per_skill_and_enter_the_hash(tmp_path, capsys
         generate("LiftSpread", 1, tmp_path / "x", skills=["spatula"], skill_iterations={"knife": 5}, workers=0)
     assert cli_main(["--task", "LiftSpread", "--configs", "1", "--skill-iters", "rolling_pin=x"]) == 2
     assert "SKILL=N" in capsys.readouterr().err
+
+
+def test_reuse_copies_demos_of_the_same_jobs_and_recomputes_the_rest(tmp_path):
+    """--reuse: demos with the job's settings are copied byte for byte; other settings, a corrupt
+    source file, or another skill's iterations changing leave exactly the affected jobs to compute."""
+    from diffskill_ros.generate.reuse import job_settings_hash
+    src = tmp_path / "a"
+    gen = lambda out, configs, **kw: generate("Lift", configs, out, workers=0, profile="tiny", iterations=1,
+                                              progress=False, horizon=H, log=lambda s: None, **kw)
+    assert gen(src, 2, skills=["spatula", "rolling_pin"])["done"] == 4
+    # only the pin's iterations change: the spatula demos are the same jobs
+    b = gen(tmp_path / "b", 2, skills=["spatula", "rolling_pin"], skill_iterations={"rolling_pin": 2}, reuse=[src])
+    assert (b["reused"], b["done"], b["failed"]) == (2, 2, 0)
+    for f in ("train_00000_spatula.npz", "train_00001_spatula.npz"):
+        assert (tmp_path / "b" / f).read_bytes() == (src / f).read_bytes()
+    mb = Manifest.load(tmp_path / "b")
+    assert len(mb.trajectories) == 4 and mb.config_hash != Manifest.load(src).config_hash
+    pin = read_trajectory(tmp_path / "b" / "train_00000_rolling_pin.npz")
+    assert pin.meta.extra["iterations"] == 2
+    # a corrupt source file is recomputed, not copied; other settings reuse nothing
+    (src / "train_00001_spatula.npz").write_bytes(b"garbage")
+    c = gen(tmp_path / "c", 2, skills=["spatula"], reuse=[src])
+    assert (c["reused"], c["done"]) == (1, 1)
+    e = generate("Lift", 1, tmp_path / "e", skills=["spatula"], workers=0, profile="tiny", iterations=2,
+                 progress=False, horizon=H, log=lambda s: None, reuse=[src])
+    assert (e["reused"], e["done"]) == (0, 1)
+    from diffskill_ros.generate import plan_jobs
+    j = plan_jobs("Lift", 1, ["rolling_pin"], "x", "tiny", "fast", 1, horizon=H, skill_iterations={"rolling_pin": 2})[0]
+    assert job_settings_hash(j) == Manifest.load(tmp_path / "e").config_hash  # 2 iterations, every skill
+    with pytest.raises(FileNotFoundError, match="not a dataset"):
+        gen(tmp_path / "f", 1, skills=["spatula"], reuse=[tmp_path / "nothing"])

@@ -119,7 +119,8 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
              workers: int | None = None, profile: str = "cpu", preset: str = "fast", iterations: int | None = None,
              split: str = "train", seed: int = 0, start: int = 0, ray_address: str | None = None,
              progress: bool = True, log: Callable[[str], None] | None = None, horizon: int | None = None,
-             torch_threads: int | None = 1, skill_iterations: Mapping[str, int] | None = None) -> dict:
+             torch_threads: int | None = 1, skill_iterations: Mapping[str, int] | None = None,
+             reuse: Sequence[str | os.PathLike] = ()) -> dict:
     """Generate (or resume) a demonstration dataset.
 
     Args:
@@ -140,9 +141,11 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
         skill_iterations: skill -> Adam iterations for those skills (e.g. {'rolling_pin': 80}: at 30
             iterations half of LiftSpread's rolling-pin demos never touch the dough, RESULTS.md
             session 7); part of the dataset's config hash.
+        reuse: dataset directories whose demos of the same jobs (same settings) are copied
+            instead of recomputed (:mod:`diffskill_ros.generate.reuse`).
 
     Returns:
-        {'out', 'total', 'skipped', 'done', 'failed', 'errors', 'wall_s'}.
+        {'out', 'total', 'skipped', 'reused', 'done', 'failed', 'errors', 'wall_s'}.
     """
     from tqdm import tqdm
 
@@ -151,9 +154,12 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
     out = str(Path(out))
     skills = list(skills or default_skills(task))
-    unknown = sorted(set(skill_iterations or {}) - set(skills))
+    # Checked against the task's skills, not this run's: a run of some skills may fill a dataset
+    # whose hash names another skill's iterations.
+    known = default_skills(task)
+    unknown = sorted(set(skill_iterations or {}) - set(known))
     if unknown:
-        raise ValueError(f"skill_iterations names skills {unknown} that this run does not demonstrate ({skills})")
+        raise ValueError(f"skill_iterations names skills {unknown} that {task} does not have ({known})")
     chash = config_hash(task, profile, preset, iterations, horizon, skill_iterations)
     Manifest.open(out, task=task, generator_version=GENERATOR_VERSION, sim_profile=profile, config_hash=chash)
     scan = reconcile(out)
@@ -171,6 +177,13 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     skipped = len(jobs_all) - len(todo)
     if skipped:
         log(f"resume: {skipped} of {len(jobs_all)} trajectories already finished")
+    reused = 0
+    if reuse and todo:
+        from diffskill_ros.generate.reuse import reuse_jobs
+        n = len(todo)
+        todo = reuse_jobs(todo, chash, out, list(reuse), log)
+        reused = n - len(todo)
+        log(f"reuse: {reused} of {n} trajectories copied from {', '.join(map(str, reuse))}")
     t0 = time.perf_counter()
     results: list[dict] = []
     bar = tqdm(total=len(todo), desc=f"generate {task}", disable=not progress or not todo, dynamic_ncols=True)
@@ -188,6 +201,7 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
         _run_local(todo, chash, workers, on_result)
     bar.close()
     failed = [r for r in results if not r["ok"]]
-    return {"out": out, "total": len(jobs_all), "skipped": skipped, "done": len(results) - len(failed),
+    return {"out": out, "total": len(jobs_all), "skipped": skipped, "reused": reused,
+            "done": len(results) - len(failed),
             "failed": len(failed), "errors": {r["file"]: r["error"] for r in failed},
             "wall_s": time.perf_counter() - t0}

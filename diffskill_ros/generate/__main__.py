@@ -29,6 +29,10 @@ def _gen_parser() -> argparse.ArgumentParser:
     p.add_argument("--iters", type=int, default=None, help="Adam iterations (default: the preset's)")
     p.add_argument("--skill-iters", nargs="+", default=None, metavar="SKILL=N",
                    help="Adam iterations for some skills, overriding --iters for them (e.g. rolling_pin=80)")
+    p.add_argument("--reuse", nargs="+", default=(), metavar="DIR",
+                   help="copy finished demos of the same jobs made with the same settings from these datasets "
+                        "instead of recomputing them (e.g. the spatula demos when only --skill-iters "
+                        "rolling_pin changed)")
     p.add_argument("--horizon", type=int, default=None, help="action steps per demo (default: the task's, 50)")
     p.add_argument("--split", default="train", choices=["train", "val", "test"], help="configuration split")
     p.add_argument("--start", type=int, default=0, help="first configuration index")
@@ -86,8 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = generate(a.task, a.configs, out, skills=skills, workers=a.workers, profile=a.profile,
                            preset=a.preset, iterations=a.iters, split=a.split, seed=a.seed, start=a.start,
                            ray_address=a.ray_address, progress=not a.no_progress,
-                           horizon=a.horizon, skill_iterations=skill_iters or None)
-    except ValueError as e:
+                           horizon=a.horizon, skill_iterations=skill_iters or None, reuse=a.reuse)
+    except (ValueError, FileNotFoundError) as e:
         print(str(e), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -96,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         print(json.dumps(summary, indent=1))
     else:
-        print(f"{summary['done']} made, {summary['skipped']} already there, {summary['failed']} failed "
+        print(f"{summary['done']} made, {summary['skipped']} already there, {summary['reused']} reused, "
+              f"{summary['failed']} failed "
               f"of {summary['total']} in {summary['wall_s']:.1f} s -> {summary['out']}")
         for f, e in summary["errors"].items():
             print(f"  {f}: {e.splitlines()[0]}")

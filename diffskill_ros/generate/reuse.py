@@ -1,0 +1,97 @@
+"""Take finished demonstrations from other datasets instead of recomputing them (``--reuse DIR``).
+
+A job's demo depends only on its own settings: task, profile, horizon, optimiser preset and
+*its* iteration count, configuration (split, index, seed) and skill; the generator is
+deterministic per job. So when a dataset is remade with different settings for one skill (say
+``--skill-iters rolling_pin=80``), the other skills' demos of an older dataset are the same
+demos, and copying them saves their whole optimisation (~70 s each on LiftSpread ``cpu``).
+
+A file is taken only when its source manifest lists it with a matching SHA-256, it reads back
+valid, its metadata names the same (task, split, index, seed, skill, profile, generator
+version, horizon), and it was made with the job's settings: its recorded config hash is either
+the destination dataset's hash or the hash a dataset made with the job's settings for every skill
+would have (:func:`job_settings_hash`). Anything else is recomputed. Copies are atomic and
+byte-identical (the file keeps its original metadata, wall times included).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Callable, Sequence
+
+from diffskill_ros.generate.jobs import GENERATOR_VERSION, Job, config_hash
+
+
+def job_settings_hash(job: Job) -> str:
+    """The config hash of a dataset made with this job's settings for every skill."""
+    return config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon)
+
+
+def find_reusable(job: Job, dataset_hash: str, sources: Sequence[str | os.PathLike],
+                  log: Callable[[str], None] | None = None) -> Path | None:
+    """The first source file that is this job's demo, or None.
+
+    Args:
+        job: the job to satisfy.
+        dataset_hash: the destination dataset's config hash.
+        sources: dataset directories to look in, in order.
+        log: told why a candidate with the right name was refused.
+    """
+    from diffskill_ros.data.manifest import Manifest
+    from diffskill_ros.data.trajectory import CorruptTrajectoryError, read_trajectory
+    from diffskill_ros.tasks import load_task
+
+    want_hashes = {dataset_hash, job_settings_hash(job)}
+    horizon = job.horizon or load_task(job.task).horizon
+    for src in sources:
+        d = Path(src)
+        if not Manifest.path_in(d).exists():
+            raise FileNotFoundError(f"--reuse {d}: no {Manifest.path_in(d).name}; not a dataset directory")
+        m = Manifest.load(d)
+        entry = m.trajectories.get(job.filename)
+        if entry is None or (m.task, m.sim_profile, m.generator_version) != (job.task, job.profile, GENERATOR_VERSION):
+            continue
+        try:
+            tr = read_trajectory(d / job.filename, expected_sha256=entry.sha256)
+        except (CorruptTrajectoryError, FileNotFoundError) as e:
+            if log:
+                log(f"reuse: {d / job.filename} refused: {e}")
+            continue
+        mt = tr.meta
+        same_job = ((mt.task, mt.split, mt.config_index, mt.seed, mt.skill, mt.sim_profile, mt.generator_version)
+                    == (job.task, job.split, job.index, job.seed, job.skill, job.profile, GENERATOR_VERSION))
+        if not same_job or tr.horizon != horizon:
+            if log:
+                log(f"reuse: {d / job.filename} refused: it is another job's demo")
+            continue
+        if mt.config_hash not in want_hashes:
+            if log:
+                log(f"reuse: {d / job.filename} refused: made with other settings (config hash {mt.config_hash})")
+            continue
+        return d / job.filename
+    return None
+
+
+def reuse_jobs(jobs: Sequence[Job], dataset_hash: str, out: str | os.PathLike, sources: Sequence[str | os.PathLike],
+               log: Callable[[str], None] | None = None) -> list[Job]:
+    """Copy every job's demo that a source holds into ``out`` (atomically, recorded in its manifest).
+
+    Returns:
+        The jobs still to compute.
+    """
+    from diffskill_ros.data.manifest import record_trajectory
+    from diffskill_ros.data.trajectory import atomic_write_bytes, file_sha256, read_trajectory
+
+    left = []
+    for job in jobs:
+        src = find_reusable(job, dataset_hash, sources, log)
+        if src is None:
+            left.append(job)
+            continue
+        data = src.read_bytes()
+        dst = Path(out) / job.filename
+        atomic_write_bytes(dst, lambda f: f.write(data))
+        tr = read_trajectory(dst)  # the copy, checked once more before it is listed
+        record_trajectory(out, job.filename, file_sha256(dst), tr.meta, tr.horizon)
+    return left
