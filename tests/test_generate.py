@@ -52,6 +52,7 @@ def test_generate_files_load_back_resume_and_report(tmp_path):
     rep = report(str(out), n_demos=2)
     g = rep["groups"]["Lift/spatula"]
     assert g["count"] == 2 and Path(rep["png"]).is_file()
+    assert sum(b["count"] for b in g["by_stage"].values()) == 2  # per configuration stage
     assert cli_main(["report", str(out)]) == 0
 
 

@@ -17,6 +17,25 @@ def _stats(v: list[float]) -> dict:
             "median": float(q[2]), "p75": float(q[3]), "max": float(q[4])}
 
 
+#: A demo "moved the dough toward its goal" above this normalized improvement (report only).
+MOVED_NI = 0.1
+
+
+def _by_stage(stages: list[str], ni: np.ndarray) -> dict:
+    """Per configuration stage (e.g. 'board_sphere->flat_box'): count, mean NI, fraction above MOVED_NI.
+
+    A skill is only expected to succeed on its own stage; the per-skill mean hides that (at 30
+    iterations half of LiftSpread's pin demos on its own stage never touched the dough).
+    """
+    out = {}
+    for st in sorted(set(stages)):
+        v = ni[np.asarray(stages) == st]
+        v = v[np.isfinite(v)]
+        out[st] = {"count": int(v.size), "mean": float(v.mean()) if v.size else float("nan"),
+                   "moved": float(np.mean(v > MOVED_NI)) if v.size else float("nan")}
+    return out
+
+
 def report(directory: str, png: str | None = None, n_demos: int = 4) -> dict:
     """Summarise a dataset directory and write a PNG of a few demos' first/middle/last frames.
 
@@ -27,7 +46,8 @@ def report(directory: str, png: str | None = None, n_demos: int = 4) -> dict:
 
     Returns:
         {'dir', 'groups': {'<task>/<skill>': {'count', 'normalized_improvement': stats, 'wall_time_s': stats,
-        'success_rate'}}, 'corrupt': [...], 'png': path or None}.
+        'success_rate', 'histogram', 'by_stage': {stage: {'count', 'mean', 'moved'}}}}, 'corrupt': [...],
+        'png': path or None}.
     """
     from diffskill_ros.data.manifest import scan_dataset
     from diffskill_ros.data.trajectory import read_trajectory
@@ -35,7 +55,7 @@ def report(directory: str, png: str | None = None, n_demos: int = 4) -> dict:
 
     d = Path(directory)
     scan = scan_dataset(d)
-    groups: dict[str, dict[str, list]] = defaultdict(lambda: {"ni": [], "wall": [], "files": []})
+    groups: dict[str, dict[str, list]] = defaultdict(lambda: {"ni": [], "wall": [], "files": [], "stage": []})
     thresholds: dict[str, float] = {}
     for name in scan.valid:
         from diffskill_ros.data.trajectory import read_meta
@@ -44,6 +64,7 @@ def report(directory: str, png: str | None = None, n_demos: int = 4) -> dict:
         g["ni"].append(m.normalized_improvement)
         g["wall"].append(m.wall_time_s)
         g["files"].append(name)
+        g["stage"].append(str(m.extra.get("stage", "?")))
         if m.task not in thresholds:
             try:
                 thresholds[m.task] = load_task(m.task).success_threshold
@@ -56,7 +77,8 @@ def report(directory: str, png: str | None = None, n_demos: int = 4) -> dict:
         out["groups"][key] = {"count": len(g["files"]), "normalized_improvement": _stats(g["ni"]),
                               "wall_time_s": _stats(g["wall"]), "success_threshold": thr,
                               "success_rate": float(np.mean(ni >= thr)) if ni.size else float("nan"),
-                              "histogram": np.histogram(np.clip(ni, -0.5, 1.0), bins=6, range=(-0.5, 1.0))[0].tolist()}
+                              "histogram": np.histogram(np.clip(ni, -0.5, 1.0), bins=6, range=(-0.5, 1.0))[0].tolist(),
+                              "by_stage": _by_stage(g["stage"], ni)}
     if png != "" and scan.valid:
         from diffskill_ros.render import save_strip
         # a few demos spread over the groups
@@ -124,6 +146,9 @@ def format_report(summary: dict) -> str:
                      f"{ni['median']:7.3f} {ni['p75']:7.3f} {ni['max']:7.3f} {g['success_rate']:5.2f} "
                      f"{w.get('median', float('nan')):14.1f} {w.get('max', float('nan')):10.1f}")
         lines.append(f"{'':28s}      NI histogram [-0.5..1.0, 6 bins]: {g['histogram']}")
+        for st, b in g.get("by_stage", {}).items():
+            lines.append(f"{'':28s}      stage {st}: n={b['count']} NI mean {b['mean']:.3f}, "
+                         f"{b['moved']:.0%} above {MOVED_NI}")
     if summary["corrupt"]:
         lines.append(f"corrupt files: {summary['corrupt']}")
     if summary["png"]:
