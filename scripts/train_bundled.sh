@@ -11,7 +11,8 @@
 # default: TrainConfig's), EVAL_CONFIGS (test configurations, default 20), THREADS (torch, default 1),
 # VAE_THREADS (torch threads of the VAE stage, default THREADS), REWARD_RELABEL_P (share of reward
 # samples with relabelled goals, default 0.5; 0 = the reference's), SKILL_ITERS (e.g.
-# "rolling_pin=80": per-skill trajectory-optimiser iterations, default none).
+# "rolling_pin=80": per-skill trajectory-optimiser iterations, default none), REUSE (dataset
+# directories whose demos of the same jobs and settings are copied instead of recomputed).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -29,6 +30,7 @@ VAE_THREADS=${VAE_THREADS:-$THREADS}
 REWARD_RELABEL_P=${REWARD_RELABEL_P:-0.5}
 GEN_ARGS=()
 [ -n "${SKILL_ITERS:-}" ] && read -r -a ITEMS <<< "$SKILL_ITERS" && GEN_ARGS=(--skill-iters "${ITEMS[@]}")
+[ -n "${REUSE:-}" ] && read -r -a DIRS <<< "$REUSE" && GEN_ARGS+=(--reuse "${DIRS[@]}")
 EPOCH_ARGS=()
 [ -n "${EPOCHS:-}" ] && EPOCH_ARGS=(--epochs "$EPOCHS")
 
