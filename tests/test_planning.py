@@ -148,3 +148,24 @@ def test_configs_round_trip_through_parameter_names():
         parameters_to_dataclass(PlannerConfig, {"n_seeds": "many"})
     with pytest.raises(ValueError):
         parameters_to_dataclass(ExecutorConfig, {"max_steps": 0})
+
+
+def test_log_objective_recovers_a_subgoal_whose_feasibility_starts_saturated_at_zero():
+    """With the reference's product loss a seed whose first feasibility starts far below the floor
+    gets (almost) no gradient toward it; the log objective climbs out and finds the plan."""
+    def sharp(tool, a, b):  # feasible only near b = (6, 0): logits ~ -45 at the start (as on LiftSpread)
+        return torch.sigmoid(10.0 * (1.5 - (b - torch.tensor([6.0, 0.0])).norm(dim=-1)))
+
+    def rew(z, g):
+        return torch.zeros(z.shape[0])
+    kw = dict(horizon=1, n_seeds=16, iterations=200, lr=0.05, dtype="float32", max_sq_norm=100.0)
+    prod = search_plans(sharp, rew, torch.zeros(2), GOAL, 1, PlannerConfig(**kw))
+    log = search_plans(sharp, rew, torch.zeros(2), GOAL, 1, PlannerConfig(objective="log", **kw))
+    assert prod.feasibility[0] < 0.01 and log.feasibility[0] > 0.9
+    assert log.score > 0.9 and prod.score <= 0.0101
+    # same scale of score either way: selection compares products
+    score, loss = score_terms(torch.tensor([[0.5, 0.2]]), torch.tensor([-0.1]), PlannerConfig(objective="log"))
+    torch.testing.assert_close(score, torch.tensor([0.1 * np.exp(-1.0)]).float())
+    torch.testing.assert_close(loss, torch.tensor([-np.log(0.1) + 1.0]).float())
+    with pytest.raises(ValueError, match="objective"):
+        PlannerConfig(objective="sum")

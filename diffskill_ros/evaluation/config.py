@@ -116,6 +116,8 @@ class EvalConfig:
         d = dataclasses.asdict(self)
         for k in ("configs", "start", "out", "figure", "video", "fps", "models"):
             d.pop(k)
+        if d["planner"].get("objective") == "product":
+            d["planner"].pop("objective")  # the default before it existed: older episodes stay valid
         parts = self.model_parts()
         ckpt = self.models_dir() / "checkpoint.json"
         if parts and ckpt.exists():

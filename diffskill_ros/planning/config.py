@@ -20,6 +20,9 @@ class PlannerConfig:
         feasibility_floor: f is clamped below at this in the score (0.01).
         reward_scale: r_bar = exp(reward_scale * min(R, 0)) (10).
         feasibility_bonus: loss = -score - feasibility_bonus * sum_i f_i (0.01).
+        objective: 'product' (the reference's loss above) or 'log' (-sum_i log f_i - reward_scale
+            min(R, 0): the same maximiser, with gradients where a feasibility is near 0; see
+            :mod:`diffskill_ros.planning.search`). Selection uses the score either way.
         top_k: best seeds kept per sequence for plots (3).
         seed: seed of the initial latents (planning is deterministic for a fixed seed and
             thread count).
@@ -41,6 +44,7 @@ class PlannerConfig:
     seed: int = 0
     batch_sequences: bool = True
     dtype: str = "auto"
+    objective: str = "product"
 
     def __post_init__(self) -> None:
         if self.horizon < 0 or self.n_seeds < 1 or self.iterations < 0 or self.top_k < 1:
@@ -49,6 +53,8 @@ class PlannerConfig:
             raise ValueError(f"need lr > 0, max_sq_norm > 0, feasibility_floor >= 0, reward_scale >= 0; got {self}")
         if self.dtype not in ("float32", "bfloat16", "auto"):
             raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'auto', got {self.dtype!r}")
+        if self.objective not in ("product", "log"):
+            raise ValueError(f"objective must be 'product' or 'log', got {self.objective!r}")
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,12 @@ reference section 5::
     score = prod_i max(F_i, 0.01) * exp(10 min(R, 0))
     loss  = -score - 0.01 sum_i F_i                     (the planner's cost C)
 
+``PlannerConfig.objective='log'`` (not the reference's) optimises the same maximiser on a log
+scale, ``loss = -sum_i log F_i - 10 min(R, 0)`` (= -log score without the floor), and still
+selects by ``score``. Its gradient through a sigmoid feasibility stays ~1 where F ~ 0: with the
+product, a subgoal whose F starts below the floor gets no gradient but the 0.01 bonus's, and on
+LiftSpread (session 8 models) every seed of spatula -> spatula stayed at F_1 ~ 1e-21.
+
 This module knows the heads only as two callables (``feasibility(tool, z_t, z_g)`` and
 ``reward(z_t, z_g)``); :func:`plan_with_models` binds them to :class:`~diffskill_ros.models.SkillModels`.
 """
@@ -103,7 +109,11 @@ class PlanResult:
 
 def score_terms(feas: torch.Tensor, reward: torch.Tensor, cfg: PlannerConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """(score (B,), loss (B,)) from feasibilities (B, H) and rewards (B,) (module docstring)."""
-    score = feas.clamp_min(cfg.feasibility_floor).prod(dim=-1) * torch.exp(cfg.reward_scale * reward.clamp(max=0.0))
+    r_term = cfg.reward_scale * reward.clamp(max=0.0)
+    score = feas.clamp_min(cfg.feasibility_floor).prod(dim=-1) * torch.exp(r_term)
+    if cfg.objective == "log":
+        # 1e-30: far below any useful F, above float32's underflow (log stays finite)
+        return score, -torch.log(feas.clamp_min(1e-30)).sum(dim=-1) - r_term
     return score, -score - cfg.feasibility_bonus * feas.sum(dim=-1)
 
 
