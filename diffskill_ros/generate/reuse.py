@@ -28,27 +28,22 @@ def job_settings_hash(job: Job) -> str:
     return config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon)
 
 
-def find_reusable(job: Job, dataset_hash: str, sources: Sequence[str | os.PathLike],
-                  log: Callable[[str], None] | None = None) -> Path | None:
-    """The first source file that is this job's demo, or None.
+def find_reusable(job: Job, dataset_hash: str, manifests: Sequence[tuple[Path, object]],
+                  log: Callable[[str], None] | None = None) -> tuple | None:
+    """The first source file that is this job's demo, as (path, SHA-256, metadata, horizon), or None.
 
     Args:
         job: the job to satisfy.
         dataset_hash: the destination dataset's config hash.
-        sources: dataset directories to look in, in order.
+        manifests: (directory, its loaded ``Manifest``) per source, in order.
         log: told why a candidate with the right name was refused.
     """
-    from diffskill_ros.data.manifest import Manifest
     from diffskill_ros.data.trajectory import CorruptTrajectoryError, read_trajectory
     from diffskill_ros.tasks import load_task
 
     want_hashes = {dataset_hash, job_settings_hash(job)}
     horizon = job.horizon or load_task(job.task).horizon
-    for src in sources:
-        d = Path(src)
-        if not Manifest.path_in(d).exists():
-            raise FileNotFoundError(f"--reuse {d}: no {Manifest.path_in(d).name}; not a dataset directory")
-        m = Manifest.load(d)
+    for d, m in manifests:
         entry = m.trajectories.get(job.filename)
         if entry is None or (m.task, m.sim_profile, m.generator_version) != (job.task, job.profile, GENERATOR_VERSION):
             continue
@@ -69,7 +64,7 @@ def find_reusable(job: Job, dataset_hash: str, sources: Sequence[str | os.PathLi
             if log:
                 log(f"reuse: {d / job.filename} refused: made with other settings (config hash {mt.config_hash})")
             continue
-        return d / job.filename
+        return d / job.filename, entry.sha256, mt, tr.horizon
     return None
 
 
@@ -79,19 +74,33 @@ def reuse_jobs(jobs: Sequence[Job], dataset_hash: str, out: str | os.PathLike, s
 
     Returns:
         The jobs still to compute.
-    """
-    from diffskill_ros.data.manifest import record_trajectory
-    from diffskill_ros.data.trajectory import atomic_write_bytes, file_sha256, read_trajectory
 
+    Raises:
+        FileNotFoundError: a source is not a dataset directory.
+    """
+    import hashlib
+
+    from diffskill_ros.data.manifest import Manifest, record_trajectory
+    from diffskill_ros.data.trajectory import atomic_write_bytes
+
+    manifests = []
+    for src in sources:
+        d = Path(src)
+        if not Manifest.path_in(d).exists():
+            raise FileNotFoundError(f"--reuse {d}: no {Manifest.path_in(d).name}; not a dataset directory")
+        manifests.append((d, Manifest.load(d)))
     left = []
     for job in jobs:
-        src = find_reusable(job, dataset_hash, sources, log)
-        if src is None:
+        found = find_reusable(job, dataset_hash, manifests, log)
+        if found is None:
             left.append(job)
             continue
+        src, sha, meta, T = found
         data = src.read_bytes()
+        if hashlib.sha256(data).hexdigest() != sha:  # changed since it was checked: compute instead
+            left.append(job)
+            continue
         dst = Path(out) / job.filename
         atomic_write_bytes(dst, lambda f: f.write(data))
-        tr = read_trajectory(dst)  # the copy, checked once more before it is listed
-        record_trajectory(out, job.filename, file_sha256(dst), tr.meta, tr.horizon)
+        record_trajectory(out, job.filename, sha, meta, T)
     return left
