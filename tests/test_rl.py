@@ -92,6 +92,29 @@ def test_load_rl_policy_runs_in_the_env(sac_run):
     assert ckpt(obs).shape == full.shape
 
 
+def test_a_run_resumes_from_its_latest_checkpoint_and_refuses_other_settings(tmp_path):
+    """The state a kill leaves (checkpoint at 100 steps, no final model): the same command continues."""
+    torch.set_num_threads(1)
+    cfg = RLConfig(algo="td3", steps=100, **{**TINY, "eval_episodes": 0})
+    train_rl(cfg, tmp_path)
+    latest = json.loads((tmp_path / "checkpoints" / "latest.json").read_text())
+    assert latest == {"steps": 100, "model": "model_100_steps.zip", "replay_buffer": "replay_buffer.pkl"}
+    for f in ("model.zip", "summary.json"):
+        (tmp_path / f).unlink()
+    with pytest.raises(ValueError, match="other settings.*learning_rate"):
+        train_rl(RLConfig(algo="td3", steps=200, **{**TINY, "eval_episodes": 0, "learning_rate": 1e-3}), tmp_path)
+    summary = train_rl(RLConfig(algo="td3", steps=200, **{**TINY, "eval_episodes": 0}), tmp_path)
+    assert summary["resumed_from_steps"] == 100 and summary["segments"] == 2 and summary["episodes"] == 4
+    assert (tmp_path / "monitor" / "0-r1.monitor.csv").is_file() and (tmp_path / "logs" / "progress.0.csv").is_file()
+    from stable_baselines3 import TD3
+    model = TD3.load(str(tmp_path / "model.zip"))
+    assert model.num_timesteps == 200 and model.action_noise is not None
+    assert json.loads((tmp_path / "checkpoints" / "latest.json").read_text())["steps"] == 200
+    (tmp_path / "checkpoints" / "latest.json").write_text("{not json")
+    with pytest.raises(ValueError, match="corrupt"):
+        train_rl(cfg, tmp_path)
+
+
 def test_td3_single_tool_short_run(tmp_path):
     torch.set_num_threads(1)
     cfg = RLConfig(algo="td3", steps=100, tools="rolling_pin", **{**TINY, "eval_episodes": 0, "checkpoint_every": 0})

@@ -4,6 +4,8 @@ Run directory layout (``out``)::
 
     config.json            RLConfig (+ package versions)
     checkpoints/model_<steps>_steps.zip   every ``checkpoint_every`` env steps
+    checkpoints/replay_buffer.pkl         the replay buffer at the latest checkpoint
+    checkpoints/latest.json               which checkpoint is complete (written last)
     model.zip              the final model (what :func:`~diffskill_ros.rl.policy.load_rl_policy` loads)
     monitor/*.monitor.csv  one row per training episode: return r, length l, wall time t,
                            final normalized_improvement, is_success, diverged (SB3 Monitor)
@@ -12,6 +14,14 @@ Run directory layout (``out``)::
     logs/events.out.tfevents.*   the same as TensorBoard events (only when tensorboard is installed)
     learning_curve.png     training episode return and final normalized improvement vs env steps
     summary.json           wall time, steps/s, deterministic evaluation vs a zero-action baseline
+
+Resuming: every file is written atomically (temporary name, then ``os.replace``), and
+``latest.json`` names a checkpoint only after its model and replay buffer are both on disk. Run
+the same command again after a kill and training continues from that checkpoint, with the
+model's weights, optimiser states, entropy coefficient, step count and replay buffer (the steps
+after it are redone; the random streams restart, so a resumed run is not bitwise the uninterrupted
+one). A larger ``steps`` extends a finished run the same way; any other change of settings is an
+error (use a new ``out``). Monitor files of a resumed segment are ``<rank>-r<k>.monitor.csv``.
 """
 
 from __future__ import annotations
@@ -40,16 +50,65 @@ def versions() -> dict[str, str]:
             "torch": torch.__version__, "numpy": np.__version__}
 
 
-def _env_factory(cfg: RLConfig, rank: int, monitor_dir: Path | None) -> Callable[[], Any]:
+def _atomic(write: Callable[[str], None], dest: Path, suffix: str) -> None:
+    """Run ``write(tmp)`` on a temporary path next to ``dest`` (ending in ``suffix``, which SB3's
+    savers would otherwise append), then rename it onto ``dest``."""
+    tmp = dest.with_name(f".{dest.name}.tmp{suffix}")
+    write(str(tmp))
+    os.replace(tmp, dest)
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    _atomic(lambda p: Path(p).write_text(json.dumps(obj, indent=2)), path, ".json")
+
+
+def _latest_checkpoint(out: Path) -> dict[str, Any] | None:
+    """``checkpoints/latest.json`` when it names files that exist, else None."""
+    f = out / "checkpoints" / "latest.json"
+    if not f.is_file():
+        return None
+    try:
+        latest = json.loads(f.read_text())
+        ok = all((out / "checkpoints" / latest[k]).is_file() for k in ("model", "replay_buffer"))
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{f} is corrupt ({e}); delete it to start the run over") from e
+    return latest if ok else None
+
+
+def _check_same_run(out: Path, cfg: RLConfig) -> None:
+    """A resume must use the saved settings (``steps`` may grow); raise ValueError otherwise."""
+    saved = RLConfig.from_dict(json.loads((out / "config.json").read_text())["config"])
+    a, b = saved.to_dict(), cfg.to_dict()
+    diff = sorted(k for k in a if k != "steps" and a[k] != b[k])
+    if diff:
+        raise ValueError(f"{out} holds a run with other settings ({', '.join(f'{k}: {a[k]!r} -> {b[k]!r}' for k in diff)}); "
+                         "use a new --out, or delete the directory to start over")
+
+
+def _env_factory(cfg: RLConfig, rank: int, monitor_dir: Path | None, segment: int = 0) -> Callable[[], Any]:
+    name = f"{rank}" if segment == 0 else f"{rank}-r{segment}"
+
     def make():
         from stable_baselines3.common.monitor import Monitor
         env = DiffSkillEnv(**cfg.env_kwargs())
         env.reset(seed=cfg.seed + rank)
         if monitor_dir is None:
             return Monitor(env, info_keywords=("normalized_improvement", "is_success", "diverged"))
-        return Monitor(env, str(monitor_dir / f"{rank}"), info_keywords=("normalized_improvement", "is_success",
+        return Monitor(env, str(monitor_dir / name), info_keywords=("normalized_improvement", "is_success",
                                                                         "diverged"))
     return make
+
+
+def _load_checkpoint(cfg: RLConfig, env, folder: Path, latest: dict[str, Any]):
+    """The SB3 model of ``latest`` (weights, optimisers, step count) with its replay buffer, on ``env``."""
+    from stable_baselines3 import SAC, TD3
+
+    cls = SAC if cfg.algo == "sac" else TD3
+    model = cls.load(str(folder / latest["model"]), env=env, device=cfg.device)
+    model.load_replay_buffer(str(folder / latest["replay_buffer"]))
+    if cfg.algo == "td3" and model.action_noise is None and cfg.action_noise > 0:
+        model.action_noise = make_model(cfg, env).action_noise
+    return model
 
 
 def make_model(cfg: RLConfig, env, tensorboard_log: str | None = None):
@@ -114,21 +173,29 @@ def evaluate_policy(policy: Callable[[dict], np.ndarray] | None, env: DiffSkillE
 
 
 def read_monitor(monitor_dir: str | os.PathLike) -> list[dict[str, float]]:
-    """Episodes from SB3 Monitor CSVs, sorted by wall time, with cumulative ``timesteps``."""
+    """Episodes from SB3 Monitor CSVs (resumed segments included), in wall-clock order, with
+    cumulative ``timesteps``; ``t`` stays seconds since its own file's start."""
     rows: list[dict[str, float]] = []
     for f in sorted(Path(monitor_dir).glob("*.monitor.csv")):
         lines = f.read_text().splitlines()
         if len(lines) < 2:
             continue
+        try:
+            t_start = float(json.loads(lines[0].lstrip("#")).get("t_start", 0.0))
+        except (ValueError, AttributeError):
+            t_start = 0.0
         header = lines[1].split(",")
         for line in lines[2:]:
             vals = line.split(",")
             if len(vals) != len(header):
                 continue
-            rows.append({k: (1.0 if v == "True" else 0.0 if v == "False" else float(v)) for k, v in zip(header, vals)})
-    rows.sort(key=lambda r: r["t"])
+            row = {k: (1.0 if v == "True" else 0.0 if v == "False" else float(v)) for k, v in zip(header, vals)}
+            row["_wall"] = t_start + row.get("t", 0.0)
+            rows.append(row)
+    rows.sort(key=lambda r: r["_wall"])
     total = 0.0
     for r in rows:
+        del r["_wall"]
         total += r["l"]
         r["timesteps"] = total
     return rows
@@ -182,7 +249,7 @@ def train_rl(cfg: RLConfig, out: str | os.PathLike) -> dict[str, Any]:
     Returns:
         The summary written to ``summary.json``.
     """
-    from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -190,11 +257,21 @@ def train_rl(cfg: RLConfig, out: str | os.PathLike) -> dict[str, Any]:
     out = Path(out)
     for sub in ("checkpoints", "monitor", "logs"):
         (out / sub).mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "versions": versions()}, indent=2))
+    latest = _latest_checkpoint(out)
+    if latest is not None:
+        _check_same_run(out, cfg)
+    segment = len(list((out / "monitor").glob("0*.monitor.csv"))) if latest is not None else 0
+    _write_json(out / "config.json", {"config": cfg.to_dict(), "versions": versions()})
 
-    env = DummyVecEnv([_env_factory(cfg, r, out / "monitor") for r in range(cfg.n_envs)])
+    env = DummyVecEnv([_env_factory(cfg, r, out / "monitor", segment) for r in range(cfg.n_envs)])
     use_tb = cfg.tensorboard and importlib.util.find_spec("tensorboard") is not None
-    model = make_model(cfg, env)
+    if latest is None:
+        model = make_model(cfg, env)
+    else:
+        model = _load_checkpoint(cfg, env, out / "checkpoints", latest)
+        if (out / "logs" / "progress.csv").is_file():  # SB3's csv logger truncates; keep the earlier segment
+            os.replace(out / "logs" / "progress.csv", out / "logs" / f"progress.{segment - 1}.csv")
+    resumed_from = model.num_timesteps
     model.set_logger(configure(str(out / "logs"), (["stdout"] if cfg.verbose else []) + ["csv"]
                                + (["tensorboard"] if use_tb else [])))
 
@@ -207,14 +284,32 @@ def train_rl(cfg: RLConfig, out: str | os.PathLike) -> dict[str, Any]:
                     self.logger.record_mean("rollout/normalized_improvement", info["normalized_improvement"])
             return True
 
+    class _Checkpoint(BaseCallback):
+        """Model + replay buffer every ``checkpoint_every`` env steps, atomically, then latest.json."""
+
+        def __init__(self, every: int, folder: Path):
+            super().__init__()
+            self.every, self.folder = every, folder
+
+        def _on_step(self) -> bool:
+            n = self.model.num_timesteps
+            if n % self.every < cfg.n_envs and n > resumed_from:
+                name = f"model_{n}_steps.zip"
+                _atomic(self.model.save, self.folder / name, ".zip")
+                _atomic(self.model.save_replay_buffer, self.folder / "replay_buffer.pkl", ".pkl")
+                _write_json(self.folder / "latest.json", {"steps": int(n), "model": name,
+                                                          "replay_buffer": "replay_buffer.pkl"})
+            return True
+
     callbacks: list[BaseCallback] = [_NICallback()]
     if cfg.checkpoint_every:
-        callbacks.append(CheckpointCallback(max(cfg.checkpoint_every // cfg.n_envs, 1), str(out / "checkpoints"),
-                                            name_prefix="model"))
+        callbacks.append(_Checkpoint(cfg.checkpoint_every, out / "checkpoints"))
     t0 = time.perf_counter()
-    model.learn(total_timesteps=cfg.steps, callback=CallbackList(callbacks), progress_bar=False)
+    if cfg.steps > resumed_from:
+        model.learn(total_timesteps=cfg.steps - resumed_from, callback=CallbackList(callbacks),
+                    reset_num_timesteps=latest is None, progress_bar=False)
     train_s = time.perf_counter() - t0
-    model.save(str(out / "model.zip"))
+    _atomic(model.save, out / "model.zip", ".zip")
     timings = {k: sum(e.get_wrapper_attr("timings")[k] for e in env.envs) for k in ("sim", "render", "reward")}
     env.close()
 
@@ -236,12 +331,13 @@ def train_rl(cfg: RLConfig, out: str | os.PathLike) -> dict[str, Any]:
     last = episodes[-10:]
     summary = {
         "algo": cfg.algo, "task": cfg.task, "tools": cfg.tools, "profile": cfg.profile, "steps": cfg.steps,
-        "train_wall_s": train_s, "env_steps_per_s": cfg.steps / train_s if train_s > 0 else float("nan"),
+        "resumed_from_steps": int(resumed_from), "segments": segment + 1, "train_wall_s": train_s,
+        "env_steps_per_s": (cfg.steps - resumed_from) / train_s if train_s > 0 else float("nan"),
         "env_time_s": timings, "eval_wall_s": eval_s, "episodes": len(episodes),
         "last10_train_return_mean": float(np.mean([e["r"] for e in last])) if last else None,
         "last10_train_normalized_improvement_mean":
             float(np.mean([e["normalized_improvement"] for e in last])) if last else None,
         "eval": evals, "tensorboard": use_tb, "versions": versions(),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _write_json(out / "summary.json", summary)
     return summary
