@@ -179,8 +179,10 @@ BENCHES: dict[str, Callable[[argparse.Namespace], Any]] = {
     "train": lambda a: _delegate("diffskill_ros.train.bench", "bench_train"),
     "gym": lambda a: _delegate("diffskill_ros.rl.bench", "bench_gym", task=a.task, profile=a.profile),
     "ros": lambda a: _delegate("ros_tools.bench", "ros_benchmark"),
-    "planner": lambda a: _delegate("diffskill_ros.planning", "bench_planner"),
-    "policy": lambda a: _delegate("diffskill_ros.planning", "bench_policy"),
+    "planner": lambda a: _delegate("diffskill_ros.planning", "bench_planner", task=a.task, models_dir=a.models,
+                                   threads=a.threads, fused=not a.autograd),
+    "policy": lambda a: _delegate("diffskill_ros.planning", "bench_policy", task=a.task, models_dir=a.models,
+                                  threads=a.threads),
 }
 
 
@@ -200,10 +202,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", default="cpu", help="simulation profile (sim)")
     ap.add_argument("--no-compile", action="store_true", help="skip the cold/cached compile measurement (sim)")
     ap.add_argument("--repeats", type=int, default=3, help="50-step rollouts timed, the best reported (sim)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (planner, policy; default 1)")
+    ap.add_argument("--models", default=None, help="trained models directory (planner, policy; default untrained "
+                                                     "heads of the task's layout: timing does not depend on weights)")
+    ap.add_argument("--autograd", action="store_true",
+                    help="planner: time the autograd path instead of the fused loss-and-gradient (PlannerConfig.fused)")
     ap.add_argument("--json", action="store_true", help="also print one JSON line")
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error("--repeats must be >= 1")
+    if args.threads < 1:
+        ap.error("--threads must be >= 1")
     from diffskill_ros.tasks import TASK_NAMES
     args.tasks = list(TASK_NAMES) if args.task == "all" else [args.task]
     result = BENCHES[args.name](args)

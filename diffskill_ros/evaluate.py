@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--dtype", default=p.dtype, choices=("auto", "float32", "bfloat16"), help="planner precision")
     ap.add_argument("--objective", default=p.objective, choices=("product", "log"),
                     help="planner loss: the reference's product, or its log (gradients where a feasibility is ~0)")
+    ap.add_argument("--planner-autograd", action="store_true",
+                    help="planner gradients by autograd over the whole batch instead of the fused chunked kernel "
+                         "(same loss; slower on CPU)")
     ap.add_argument("--max-steps", type=int, default=e.max_steps, help=f"policy steps per skill ({e.max_steps})")
     ap.add_argument("--zero-steps", type=int, default=e.zero_steps, help=f"settling steps per skill ({e.zero_steps})")
     ap.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (default 1)")
@@ -71,7 +74,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         task=a.task, method=a.method, configs=a.configs, start=a.start, split=a.split, seed=a.seed, profile=a.profile,
         models=a.models, out=a.out, through_ros=a.through_ros,
         planner=PlannerConfig(horizon=a.horizon, n_seeds=a.seeds, iterations=a.iterations, lr=a.lr, dtype=a.dtype,
-                              objective=a.objective),
+                              objective=a.objective, fused=not a.planner_autograd),
         executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps), threads=a.threads,
         ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_preset=a.oracle_preset, oracle_iterations=a.oracle_iterations,
         rl_run=a.rl_run)

@@ -169,3 +169,58 @@ def test_log_objective_recovers_a_subgoal_whose_feasibility_starts_saturated_at_
     torch.testing.assert_close(loss, torch.tensor([-np.log(0.1) + 1.0]).float())
     with pytest.raises(ValueError, match="objective"):
         PlannerConfig(objective="sum")
+
+
+def _tiny_skill_models(seed=0):
+    from diffskill_ros.data import Normalization
+    from diffskill_ros.models import HeadConfig, SkillModels, SkillModelsConfig
+    torch.manual_seed(seed)
+    cfg = SkillModelsConfig(task="LiftSpread", action_tools=("rolling_pin", "spatula"),
+                            action_slices=((0, 4), (4, 10)), head=HeadConfig(hidden=(32, 24)))
+    models = SkillModels(cfg, Normalization(0.5, 1.2, -0.1, 0.05)).eval()
+    for p in models.parameters():  # spread the logits so that both sides of the floor and ReLUs occur
+        p.data.mul_(3.0)
+    return models
+
+
+@pytest.mark.parametrize("objective", ["product", "log"])
+def test_fused_loss_and_gradient_equal_autograd(objective):
+    """FusedHeadsLoss (chunked, hand-written input gradients) against autograd over the whole batch."""
+    from diffskill_ros.planning.fused import FusedHeadsLoss
+    from diffskill_ros.planning.search import _batch_terms
+    models = _tiny_skill_models()
+    cfg = PlannerConfig(horizon=3, objective=objective)
+    seqs = tool_sequences(2, 3)
+    N = 7
+    g = torch.Generator().manual_seed(1)
+    z = torch.randn(len(seqs) * N, 3, 8, generator=g, dtype=torch.float32)
+    z_obs, z_goal = torch.randn(1, 8, generator=g), torch.randn(1, 8, generator=g)
+    rows = torch.tensor(seqs).repeat_interleave(N, dim=0)
+    zr = z.clone().requires_grad_(True)
+    f, r = _batch_terms(zr, z_obs, z_goal, rows, models.feasibility_prob, models.reward_value)
+    ref = score_terms(f, r, cfg)[1]
+    (ref_g,) = torch.autograd.grad(ref.sum(), zr)
+    assert 0.02 < float((f < cfg.feasibility_floor).float().mean()) < 0.95  # both branches of the clamp
+    fused = FusedHeadsLoss.from_models(models, lambda f, r: score_terms(f, r, cfg)[1], chunk=3)  # splits blocks
+    loss, grad = fused(z, z_obs, z_goal, seqs, N)
+    torch.testing.assert_close(loss, ref.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(grad, ref_g, rtol=1e-4, atol=1e-6)
+    assert float(grad.abs().max()) > 1e-3  # the check compares real gradients
+    with pytest.raises(ValueError, match="rows"):
+        fused(z[:-1], z_obs, z_goal, seqs, N)
+
+
+def test_fused_planning_gives_the_autograd_plan():
+    from diffskill_ros.planning import plan_with_models
+    from diffskill_ros.planning.fused import FrozenMLP
+    models = _tiny_skill_models(2)
+    obs, goal = torch.rand(1, 4, 64, 64), torch.rand(1, 4, 64, 64)
+    kw = dict(horizon=2, n_seeds=24, iterations=30, lr=0.1, dtype="float32")
+    a = plan_with_models(models, obs, goal, PlannerConfig(fused=False, **kw))
+    b = plan_with_models(models, obs, goal, PlannerConfig(fused=True, **kw))
+    assert a.tools == b.tools
+    torch.testing.assert_close(b.latents, a.latents, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose([s.score for s in b.sequences], [s.score for s in a.sequences], rtol=1e-4)
+    assert all(p.requires_grad for p in models.parameters())  # frozen only while planning
+    with pytest.raises(ValueError, match="Linear, ReLU"):
+        FrozenMLP.from_sequential(torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Tanh(), torch.nn.Linear(2, 1)))

@@ -118,6 +118,9 @@ class EvalConfig:
             d.pop(k)
         if d["planner"].get("objective") == "product":
             d["planner"].pop("objective")  # the default before it existed: older episodes stay valid
+        # how the gradient is computed (fused or autograd) is not a setting of the result: the same
+        # loss, equal up to float rounding, like the thread count (which is not hashed either)
+        d["planner"].pop("fused", None)
         parts = self.model_parts()
         ckpt = self.models_dir() / "checkpoint.json"
         if parts and ckpt.exists():

@@ -23,7 +23,8 @@ def _models(task: str, models_dir: str | None):
 
 
 def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_seeds: int = 1000,
-                  iterations: int = 500, threads: int = 1, dtype: str = "auto", horizon: int = 0) -> dict[str, Any]:
+                  iterations: int = 500, threads: int = 1, dtype: str = "auto", horizon: int = 0,
+                  fused: bool = True) -> dict[str, Any]:
     """Wall time of one full plan (all K^H sequences, N seeds x iterations Adam steps).
 
     Args:
@@ -34,6 +35,7 @@ def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_see
         threads: torch CPU threads.
         dtype: planner precision ('auto', 'float32', 'bfloat16').
         horizon: H (0 = the task's num_stages).
+        fused: PlannerConfig.fused (False times the autograd path).
 
     Returns:
         Figures: seconds per tool sequence, total, Adam steps per second, the precision used.
@@ -45,14 +47,15 @@ def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_see
     torch.set_num_threads(int(threads))
     models = _models(task, models_dir)
     H = horizon or load_task(task).num_stages
-    cfg = PlannerConfig(horizon=H, n_seeds=n_seeds, iterations=iterations, dtype=dtype)
+    cfg = PlannerConfig(horizon=H, n_seeds=n_seeds, iterations=iterations, dtype=dtype, fused=fused)
     g = torch.Generator().manual_seed(0)
     obs, goal = torch.rand(1, 4, 64, 64, generator=g), torch.rand(1, 4, 64, 64, generator=g)
-    plan_with_models(models, obs, goal, PlannerConfig(horizon=H, n_seeds=8, iterations=2, dtype=dtype))  # warm up
+    plan_with_models(models, obs, goal, PlannerConfig(horizon=H, n_seeds=8, iterations=2, dtype=dtype, fused=fused))
     res = plan_with_models(models, obs, goal, cfg)
     S = len(res.sequences)
     return {"task": task, "n_tools": models.config.n_tools, "horizon": H, "sequences": S, "n_seeds": n_seeds,
             "iterations": iterations, "threads": threads, "dtype": res.dtype,
+            "gradients": "fused" if fused and res.dtype == "float32" else "autograd",
             "planning_s_per_sequence": res.time_per_sequence_s, "planning_s_total": res.planning_time_s,
             "seed_steps_per_s": S * n_seeds * iterations / res.planning_time_s,
             "head_hidden": list(models.config.head.hidden), "target_s_per_sequence": 10.0}

@@ -23,6 +23,9 @@ class PlannerConfig:
         objective: 'product' (the reference's loss above) or 'log' (-sum_i log f_i - reward_scale
             min(R, 0): the same maximiser, with gradients where a feasibility is near 0; see
             :mod:`diffskill_ros.planning.search`). Selection uses the score either way.
+        fused: in float32, compute the Adam steps' loss and gradient with
+            :mod:`diffskill_ros.planning.fused` (chunked, no autograd; the same function, equal to
+            autograd's up to float rounding) instead of autograd over the whole batch.
         top_k: best seeds kept per sequence for plots (3).
         seed: seed of the initial latents (planning is deterministic for a fixed seed and
             thread count).
@@ -45,6 +48,7 @@ class PlannerConfig:
     batch_sequences: bool = True
     dtype: str = "auto"
     objective: str = "product"
+    fused: bool = True
 
     def __post_init__(self) -> None:
         if self.horizon < 0 or self.n_seeds < 1 or self.iterations < 0 or self.top_k < 1:

@@ -16,6 +16,7 @@ import torch
 
 LossFn = Callable[[torch.Tensor], torch.Tensor]
 ProjectFn = Callable[[torch.Tensor], torch.Tensor]
+ValueAndGradFn = Callable[[torch.Tensor], "tuple[torch.Tensor, torch.Tensor]"]
 
 
 def project_ball(z: torch.Tensor, max_sq_norm: float) -> torch.Tensor:
@@ -51,11 +52,15 @@ class AdamResult:
 
 
 def adam_optimize(loss_fn: LossFn, z_init: torch.Tensor, project: ProjectFn, lr: float = 0.5,
-                  iterations: int = 500, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> AdamResult:
+                  iterations: int = 500, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
+                  value_and_grad: ValueAndGradFn | None = None) -> AdamResult:
     """Minimise sum_b loss_fn(z)[b] over z with Adam, projecting after every step.
 
     Args:
         loss_fn: z (B, H, D) -> per-seed loss (B,), differentiable in z.
+        value_and_grad: optional z -> (loss_fn(z) (B,), d sum(loss) / dz (B, H, D)) computed
+            without autograd (e.g. :class:`~diffskill_ros.planning.fused.FusedHeadsLoss`); used for
+            the steps when given.
         z_init: (B, H, D) initial latents (projected before the first step).
         project: z -> z projected onto the feasible set (e.g. :func:`project_ball`).
         lr: Adam step size.
@@ -74,8 +79,11 @@ def adam_optimize(loss_fn: LossFn, z_init: torch.Tensor, project: ProjectFn, lr:
     b1, b2 = betas
     history = torch.empty(iterations + 1)
     for it in range(1, iterations + 1):
-        loss = loss_fn(z)
-        (g,) = torch.autograd.grad(loss.sum(), z)
+        if value_and_grad is not None:
+            loss, g = value_and_grad(z.detach())
+        else:
+            loss = loss_fn(z)
+            (g,) = torch.autograd.grad(loss.sum(), z)
         history[it - 1] = loss.detach().mean()
         with torch.no_grad():  # Adam, as torch.optim.Adam (no weight decay, no amsgrad)
             m.lerp_(g, 1 - b1)

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from diffskill_ros.planning.config import PlannerConfig, resolve_dtype
+from diffskill_ros.planning.fused import FusedHeadsLoss
 from diffskill_ros.planning.planner import adam_optimize, project_ball
 
 FeasibilityFn = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -136,7 +137,8 @@ def _batch_terms(z: torch.Tensor, z_obs: torch.Tensor, z_goal: torch.Tensor, seq
 
 
 def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tensor, z_goal: torch.Tensor,
-                 n_tools: int, cfg: PlannerConfig, sequences: Sequence[Sequence[int]] | None = None) -> PlanResult:
+                 n_tools: int, cfg: PlannerConfig, sequences: Sequence[Sequence[int]] | None = None,
+                 fused: FusedHeadsLoss | None = None) -> PlanResult:
     """Optimise N subgoal seeds for each tool sequence and return the best (sequence, subgoals).
 
     Args:
@@ -147,6 +149,9 @@ def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tens
         n_tools: K.
         cfg: planner settings; ``cfg.horizon`` must be >= 1 here.
         sequences: the sequences to search (default all K^H, :func:`tool_sequences`).
+        fused: the same heads as a :class:`~diffskill_ros.planning.fused.FusedHeadsLoss`: the Adam
+            steps then use its chunked loss and gradient instead of autograd (float32 only;
+            bfloat16 keeps autocast + autograd).
 
     Returns:
         :class:`PlanResult` (the best seed over all sequences; ties go to the earlier sequence).
@@ -166,20 +171,23 @@ def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tens
     dtype = resolve_dtype(cfg.dtype)
     cast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if dtype == "bfloat16" else contextlib.nullcontext
 
-    def run(z0: torch.Tensor, rows: torch.Tensor):
+    use_fused = fused is not None and dtype == "float32"
+
+    def run(z0: torch.Tensor, rows: torch.Tensor, block: list[tuple[int, ...]]):
         def loss_fn(z: torch.Tensor) -> torch.Tensor:
             with cast():
                 f, r = _batch_terms(z, z_obs, z_goal, rows, feasibility, reward)
             return score_terms(f, r, cfg)[1]
-        return adam_optimize(loss_fn, z0, project, cfg.lr, cfg.iterations)
+        vg = (lambda z: fused(z, z_obs, z_goal, block, N)) if use_fused else None
+        return adam_optimize(loss_fn, z0, project, cfg.lr, cfg.iterations, value_and_grad=vg)
 
     t0 = time.perf_counter()
     if cfg.batch_sequences:
-        res = run(z_init.reshape(S * N, H, D), seq_t.repeat_interleave(N, dim=0))
+        res = run(z_init.reshape(S * N, H, D), seq_t.repeat_interleave(N, dim=0), seqs)
         z_all, history = res.z.reshape(S, N, H, D), res.loss_history
         times = [res.wall_s / S] * S
     else:
-        outs = [run(z_init[s], seq_t[s].expand(N, H)) for s in range(S)]
+        outs = [run(z_init[s], seq_t[s].expand(N, H), [seqs[s]]) for s in range(S)]
         z_all = torch.stack([o.z for o in outs])
         history = torch.stack([o.loss_history for o in outs]).mean(0)
         times = [o.wall_s for o in outs]
@@ -226,10 +234,11 @@ def plan_with_models(models, obs: torch.Tensor, goal: torch.Tensor, cfg: Planner
         sequences: restrict the search to these tool sequences (ablations); default all.
     """
     obs, goal = obs.reshape(1, *obs.shape[-3:]), goal.reshape(1, *goal.shape[-3:])
+    fused = FusedHeadsLoss.from_models(models, lambda f, r: score_terms(f, r, cfg)[1]) if cfg.fused else None
     with frozen(models):
         z_obs, z_goal = models.encode(obs)[0], models.encode(goal)[0]
         return search_plans(models.feasibility_prob, models.reward_value, z_obs, z_goal,
-                            models.config.n_tools, cfg, sequences)
+                            models.config.n_tools, cfg, sequences, fused)
 
 
 @torch.no_grad()
