@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--dtype", default=p.dtype, choices=("auto", "float32", "bfloat16"), help="planner precision")
     ap.add_argument("--objective", default=p.objective, choices=("product", "log"),
                     help="planner loss: the reference's product, or its log (gradients where a feasibility is ~0)")
+    ap.add_argument("--rerank", type=int, default=p.rerank,
+                    help="re-score each sequence's best M seeds at the latents of their decoded subgoal images "
+                         "and choose by that (0 = off, the reference)")
     ap.add_argument("--planner-autograd", action="store_true",
                     help="planner gradients by autograd over the whole batch instead of the fused chunked kernel "
                          "(same loss; slower on CPU)")
@@ -74,7 +77,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         task=a.task, method=a.method, configs=a.configs, start=a.start, split=a.split, seed=a.seed, profile=a.profile,
         models=a.models, out=a.out, through_ros=a.through_ros,
         planner=PlannerConfig(horizon=a.horizon, n_seeds=a.seeds, iterations=a.iterations, lr=a.lr, dtype=a.dtype,
-                              objective=a.objective, fused=not a.planner_autograd),
+                              objective=a.objective, fused=not a.planner_autograd, rerank=a.rerank),
         executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps), threads=a.threads,
         ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_preset=a.oracle_preset, oracle_iterations=a.oracle_iterations,
         rl_run=a.rl_run)

@@ -224,3 +224,27 @@ def test_fused_planning_gives_the_autograd_plan():
     assert all(p.requires_grad for p in models.parameters())  # frozen only while planning
     with pytest.raises(ValueError, match="Linear, ReLU"):
         FrozenMLP.from_sequential(torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Tanh(), torch.nn.Linear(2, 1)))
+
+
+def test_rerank_scores_the_re_encoded_subgoal_images():
+    from diffskill_ros.planning import plan_with_models, subgoal_images
+    from diffskill_ros.planning.search import _batch_terms
+    models = _tiny_skill_models(3)
+    obs, goal = torch.rand(1, 4, 64, 64), torch.rand(1, 4, 64, 64)
+    kw = dict(horizon=2, n_seeds=12, iterations=5, lr=0.1, dtype="float32")
+    plain = plan_with_models(models, obs, goal, PlannerConfig(**kw))
+    res = plan_with_models(models, obs, goal, PlannerConfig(rerank=5, **kw))
+    assert [s.search_score for s in res.sequences] == pytest.approx([s.score for s in plain.sequences])
+    assert max(s.score for s in res.sequences) == res.score
+    with torch.no_grad():
+        z_obs, z_goal = models.encode(obs), models.encode(goal)
+        for s in res.sequences:
+            assert len(s.top_scores) == 5 and np.all(np.diff(s.top_scores) <= 0)
+            rgb, depth = subgoal_images(models, s.top_latents[0])
+            z_re = models.encode(models.observation(rgb, depth))[None]
+            f, r = _batch_terms(z_re, z_obs, z_goal, torch.tensor([s.tools]), models.feasibility_prob,
+                                models.reward_value)
+            assert float(score_terms(f, r, PlannerConfig())[0][0]) == pytest.approx(s.score, rel=1e-3)
+    assert "search_score" in res.summary(["rolling_pin", "spatula"])["sequences"][0]
+    with pytest.raises(ValueError, match="rerank"):
+        PlannerConfig(rerank=-1)

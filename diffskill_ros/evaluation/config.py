@@ -121,6 +121,8 @@ class EvalConfig:
         # how the gradient is computed (fused or autograd) is not a setting of the result: the same
         # loss, equal up to float rounding, like the thread count (which is not hashed either)
         d["planner"].pop("fused", None)
+        if d["planner"].get("rerank") == 0:
+            d["planner"].pop("rerank")  # off, as before it existed
         parts = self.model_parts()
         ckpt = self.models_dir() / "checkpoint.json"
         if parts and ckpt.exists():

@@ -27,6 +27,12 @@ class PlannerConfig:
             :mod:`diffskill_ros.planning.fused` (chunked, no autograd; the same function, equal to
             autograd's up to float rounding) instead of autograd over the whole batch.
         top_k: best seeds kept per sequence for plots (3).
+        rerank: 0 (the reference) or M >= 1: after the search, re-score each sequence's best M
+            seeds at the latents of their decoded subgoal images (encode(decode(z)), through the
+            same uint8 RGB + depth images the policy gets) and choose by that score. The heads
+            are then judged on latents of images they could have seen, not on the optimised
+            latents, where (LiftSpread, session 8) the reward head saturated at R >= 0 and every
+            sequence tied. Costs M x K^H x H decodes and encodes.
         seed: seed of the initial latents (planning is deterministic for a fixed seed and
             thread count).
         batch_sequences: optimise all K^H sequences in one batch (same result, faster).
@@ -49,6 +55,7 @@ class PlannerConfig:
     dtype: str = "auto"
     objective: str = "product"
     fused: bool = True
+    rerank: int = 0
 
     def __post_init__(self) -> None:
         if self.horizon < 0 or self.n_seeds < 1 or self.iterations < 0 or self.top_k < 1:
@@ -57,6 +64,8 @@ class PlannerConfig:
             raise ValueError(f"need lr > 0, max_sq_norm > 0, feasibility_floor >= 0, reward_scale >= 0; got {self}")
         if self.dtype not in ("float32", "bfloat16", "auto"):
             raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'auto', got {self.dtype!r}")
+        if self.rerank < 0:
+            raise ValueError(f"rerank must be >= 0, got {self.rerank}")
         if self.objective not in ("product", "log"):
             raise ValueError(f"objective must be 'product' or 'log', got {self.objective!r}")
 

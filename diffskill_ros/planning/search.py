@@ -56,6 +56,8 @@ class SequenceResult:
         feasibility: (H,) F_i of the best seed.
         reward: R of the best seed (Sinkhorn units).
         planning_time_s: its share of the optimisation wall time, seconds.
+        search_score: with ``PlannerConfig.rerank``, the best score at the optimised latents
+            (``score`` is then at the re-encoded ones); else None.
     """
 
     tools: tuple[int, ...]
@@ -65,6 +67,7 @@ class SequenceResult:
     feasibility: np.ndarray
     reward: float
     planning_time_s: float
+    search_score: float | None = None
 
 
 @dataclass
@@ -105,7 +108,9 @@ class PlanResult:
                 "dtype": self.dtype, "latents": self.latents.tolist(),
                 "sequences": [{"skills": [names[k] for k in s.tools], "score": s.score,
                                "feasibility": [float(f) for f in s.feasibility], "predicted_reward": s.reward,
-                               "planning_time_s": s.planning_time_s} for s in self.sequences]}
+                               "planning_time_s": s.planning_time_s}
+                              | ({"search_score": s.search_score} if s.search_score is not None else {})
+                              for s in self.sequences]}
 
 
 def score_terms(feas: torch.Tensor, reward: torch.Tensor, cfg: PlannerConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -196,7 +201,7 @@ def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tens
                             feasibility, reward)
     score = score_terms(f, r, cfg)[0].reshape(S, N)
     f, r = f.reshape(S, N, H), r.reshape(S, N)
-    k = min(cfg.top_k, N)
+    k = min(max(cfg.top_k, cfg.rerank), N)
     results = []
     for s in range(S):
         top = torch.topk(score[s], k)
@@ -237,8 +242,46 @@ def plan_with_models(models, obs: torch.Tensor, goal: torch.Tensor, cfg: Planner
     fused = FusedHeadsLoss.from_models(models, lambda f, r: score_terms(f, r, cfg)[1]) if cfg.fused else None
     with frozen(models):
         z_obs, z_goal = models.encode(obs)[0], models.encode(goal)[0]
-        return search_plans(models.feasibility_prob, models.reward_value, z_obs, z_goal,
-                            models.config.n_tools, cfg, sequences, fused)
+        res = search_plans(models.feasibility_prob, models.reward_value, z_obs, z_goal,
+                           models.config.n_tools, cfg, sequences, fused)
+        return rerank_reencoded(models, res, z_obs, z_goal, cfg) if cfg.rerank else res
+
+
+@torch.no_grad()
+def rerank_reencoded(models, res: PlanResult, z_obs: torch.Tensor, z_goal: torch.Tensor,
+                     cfg: PlannerConfig) -> PlanResult:
+    """Re-score each sequence's best ``cfg.rerank`` seeds at encode(decode(z)) and choose again.
+
+    The re-encoding goes through :func:`subgoal_images` (uint8 RGB + metric depth), i.e. the
+    latents of the very images the policy will be given. Latents, images and timing stay those
+    of the search; ``score``, ``feasibility`` and ``reward`` become the re-encoded ones, and
+    ``search_score`` keeps the search's.
+
+    Args:
+        models: the :class:`~diffskill_ros.models.SkillModels` that planned.
+        res: :func:`search_plans`'s result (with >= 1 top latents per sequence).
+        z_obs, z_goal: (D,) latents of the observation and the goal.
+        cfg: the planner settings (``rerank`` >= 1).
+    """
+    t0 = time.perf_counter()
+    t_search = res.planning_time_s
+    seqs = []
+    for s in res.sequences:
+        lat = s.top_latents[:cfg.rerank]                                             # (M, H, D)
+        M, H, D = lat.shape
+        rgb, depth = subgoal_images(models, lat)
+        z_re = models.encode(models.observation(rgb, depth)).reshape(M, H, D)
+        f, r = _batch_terms(z_re, z_obs.reshape(1, D), z_goal.reshape(1, D),
+                            torch.tensor(s.tools).expand(M, H), models.feasibility_prob, models.reward_value)
+        score = score_terms(f, r, cfg)[0]
+        order = torch.argsort(score, descending=True, stable=True)
+        b = int(order[0])
+        seqs.append(SequenceResult(s.tools, float(score[b]), score[order].numpy().copy(), lat[order].clone(),
+                                   f[b].numpy().copy(), float(r[b]), s.planning_time_s, search_score=s.score))
+    best = max(range(len(seqs)), key=lambda i: (seqs[i].score, -i))
+    bs = seqs[best]
+    return PlanResult(bs.tools, bs.top_latents[0].clone(), bs.score, bs.feasibility, bs.reward, seqs,
+                      t_search + time.perf_counter() - t0, res.loss_history, res.dtype)
 
 
 @torch.no_grad()
