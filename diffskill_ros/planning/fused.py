@@ -128,8 +128,8 @@ class FusedHeadsLoss:
         if B != len(seqs) * n_seeds:
             raise ValueError(f"z has {B} rows, expected {len(seqs)} sequences x {n_seeds} seeds")
         z = z.detach()
-        loss = torch.empty(B)
-        grad = torch.zeros(B, H, D)
+        loss = torch.empty(B, device=z.device)
+        grad = torch.zeros(B, H, D, device=z.device)
         with torch.no_grad():
             for s, tools in enumerate(seqs):
                 for lo in range(s * n_seeds, (s + 1) * n_seeds, self.chunk):
