@@ -115,6 +115,22 @@ def test_a_run_resumes_from_its_latest_checkpoint_and_refuses_other_settings(tmp
         train_rl(cfg, tmp_path)
 
 
+def test_the_evaluation_harness_runs_a_trained_sac_run(sac_run, tmp_path):
+    from diffskill_ros.evaluate import run_evaluation
+    from diffskill_ros.evaluation import EvalConfig
+    from diffskill_ros.planning import ExecutorConfig
+    out, _ = sac_run
+    cfg = EvalConfig(task="LiftSpread", method="sac", profile="tiny", configs=1, out=str(tmp_path), rl_run=str(out),
+                     executor=ExecutorConfig(max_steps=3, zero_steps=1), ni_every=100, figure=False, video=False)
+    doc = run_evaluation(cfg, log=lambda s: None)
+    ep = doc["episodes"][0]
+    assert doc["n"] == 1 and np.isfinite(ep["normalized_improvement"]) and ep["steps"] == 3 * 2
+    assert "| sac |" in (tmp_path / "table.md").read_text()
+    logs = []
+    again = run_evaluation(cfg, log=logs.append)
+    assert "finished earlier" in logs[0] and again["episodes"][0] == ep
+
+
 def test_td3_single_tool_short_run(tmp_path):
     torch.set_num_threads(1)
     cfg = RLConfig(algo="td3", steps=100, tools="rolling_pin", **{**TINY, "eval_episodes": 0, "checkpoint_every": 0})
