@@ -90,21 +90,24 @@ class FusedHeadsLoss:
         reward: the reward MLP (standardised output).
         reward_scale, reward_shift: R = reward_scale * output + reward_shift (Sinkhorn units).
         loss_terms: (F (c, H), R (c,)) -> per-seed loss (c,), differentiable (the planner's cost).
-        chunk: seeds per chunk. 512 measured best on the 2-core EPYC (1 thread: 17-21 s per sequence
-            against 19-26 s with autograd, 256: 20-21 s; 2 threads: 10-11 s against 13 s); a
-            chunk's (512, 256) activations are 0.5 MB each.
+        chunk: seeds per chunk; 0 (default) = 512 x torch.get_num_threads() at call time. On the
+            2-core EPYC (loss + gradient of 4 x 1000 seeds, best of 12, against autograd's 187 ms
+            on 1 thread and 109 ms on 2): 1 thread 133 ms at 512, 142 ms at 1000; 2 threads 85 ms
+            at 512, 70 ms at 1000 (each op's fixed cost is not shared by the threads, so fewer,
+            larger chunks pay there). Stacking the H + 1 heads into batched GEMMs was slower
+            (157 / 87 ms). A (512, 256) activation is 0.5 MB.
     """
 
     def __init__(self, feasibility: Sequence[FrozenMLP], reward: FrozenMLP, reward_scale: float,
-                 reward_shift: float, loss_terms: LossTerms, chunk: int = 512) -> None:
-        if chunk < 1:
-            raise ValueError(f"chunk must be >= 1, got {chunk}")
+                 reward_shift: float, loss_terms: LossTerms, chunk: int = 0) -> None:
+        if chunk < 0:
+            raise ValueError(f"chunk must be >= 0 (0 = auto), got {chunk}")
         self.feasibility, self.reward = list(feasibility), reward
         self.reward_scale, self.reward_shift = float(reward_scale), float(reward_shift)
         self.loss_terms, self.chunk = loss_terms, int(chunk)
 
     @classmethod
-    def from_models(cls, models, loss_terms: LossTerms, chunk: int = 512) -> "FusedHeadsLoss":
+    def from_models(cls, models, loss_terms: LossTerms, chunk: int = 0) -> "FusedHeadsLoss":
         """From :class:`~diffskill_ros.models.SkillModels` (its heads and reward normalisation)."""
         norm = models.normalization
         return cls([FrozenMLP.from_sequential(h.net) for h in models.feasibility],
@@ -130,10 +133,11 @@ class FusedHeadsLoss:
         z = z.detach()
         loss = torch.empty(B, device=z.device)
         grad = torch.zeros(B, H, D, device=z.device)
+        chunk = self.chunk or 512 * torch.get_num_threads()
         with torch.no_grad():
             for s, tools in enumerate(seqs):
-                for lo in range(s * n_seeds, (s + 1) * n_seeds, self.chunk):
-                    hi = min(lo + self.chunk, (s + 1) * n_seeds)
+                for lo in range(s * n_seeds, (s + 1) * n_seeds, chunk):
+                    hi = min(lo + chunk, (s + 1) * n_seeds)
                     loss[lo:hi] = self._chunk(z[lo:hi], z_obs, z_goal, tools, grad[lo:hi])
         return loss, grad
 
