@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rerank", type=int, default=p.rerank,
                     help="re-score each sequence's best M seeds at the latents of their decoded subgoal images "
                          "and choose by that (0 = off, the reference)")
+    ap.add_argument("--last-subgoal", default=p.last_subgoal, choices=("decoded", "goal"),
+                    help="the last skill's goal image: its decoded subgoal (the reference) or the goal image itself")
     ap.add_argument("--planner-autograd", action="store_true",
                     help="planner gradients by autograd over the whole batch instead of the fused chunked kernel "
                          "(same loss; slower on CPU)")
@@ -77,7 +79,8 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         task=a.task, method=a.method, configs=a.configs, start=a.start, split=a.split, seed=a.seed, profile=a.profile,
         models=a.models, out=a.out, through_ros=a.through_ros,
         planner=PlannerConfig(horizon=a.horizon, n_seeds=a.seeds, iterations=a.iterations, lr=a.lr, dtype=a.dtype,
-                              objective=a.objective, fused=not a.planner_autograd, rerank=a.rerank),
+                              objective=a.objective, fused=not a.planner_autograd, rerank=a.rerank,
+                              last_subgoal=a.last_subgoal),
         executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps), threads=a.threads,
         ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_preset=a.oracle_preset, oracle_iterations=a.oracle_iterations,
         rl_run=a.rl_run)

@@ -106,14 +106,14 @@ class PlannerNode(Node):
         return response
 
     def _plan(self) -> str:
-        from diffskill_ros.planning import plan_with_models, subgoal_images
+        from diffskill_ros.planning import plan_goal_images, plan_with_models
         obs, goal = self._pair(COLOR, DEPTH), self._pair(GOAL_COLOR, GOAL_DEPTH)
         if obs is None or goal is None:
             raise RuntimeError("no observation and goal image pair received yet")
         m = self.models
         res = plan_with_models(m, m.observation(obs[1], obs[2])[None], m.observation(goal[1], goal[2])[None],
                                self.planner_cfg)
-        rgb, depth = subgoal_images(m, res.latents)
+        rgb, depth = plan_goal_images(m, res.latents, (goal[1], goal[2]), self.planner_cfg)
         self.plans += 1
         self.planned_goal = goal[0]
         stamp = self.get_clock().now().to_msg()

@@ -248,3 +248,24 @@ def test_rerank_scores_the_re_encoded_subgoal_images():
     assert "search_score" in res.summary(["rolling_pin", "spatula"])["sequences"][0]
     with pytest.raises(ValueError, match="rerank"):
         PlannerConfig(rerank=-1)
+
+
+def test_last_subgoal_goal_hands_the_last_skill_the_goal_image_itself():
+    from diffskill_ros.planning import plan_goal_images, subgoal_images
+    models = _tiny_skill_models(4)
+    lat = torch.randn(2, 8)
+    rgb_goal = np.full((64, 64, 3), 7, np.uint8)
+    depth_goal = np.full((64, 64), 0.8, np.float32)
+    depth_goal[0, 0] = np.nan  # no return: passed on as is
+    dec = subgoal_images(models, lat)
+    same = plan_goal_images(models, lat, (rgb_goal, depth_goal), PlannerConfig())
+    np.testing.assert_array_equal(same[0], dec[0])
+    rgb, depth = plan_goal_images(models, lat, (rgb_goal, depth_goal), PlannerConfig(last_subgoal="goal"))
+    np.testing.assert_array_equal(rgb[0], dec[0][0])
+    np.testing.assert_array_equal(rgb[1], rgb_goal)
+    np.testing.assert_array_equal(depth[1], depth_goal)
+    np.testing.assert_array_equal(dec[0][1], subgoal_images(models, lat)[0][1])  # decoded images untouched
+    with pytest.raises(ValueError, match="do not match"):
+        plan_goal_images(models, lat, (rgb_goal[:32], depth_goal), PlannerConfig(last_subgoal="goal"))
+    with pytest.raises(ValueError, match="last_subgoal"):
+        PlannerConfig(last_subgoal="final")

@@ -123,6 +123,8 @@ class EvalConfig:
         d["planner"].pop("fused", None)
         if d["planner"].get("rerank") == 0:
             d["planner"].pop("rerank")  # off, as before it existed
+        if d["planner"].get("last_subgoal") == "decoded":
+            d["planner"].pop("last_subgoal")  # the reference, as before it existed
         parts = self.model_parts()
         ckpt = self.models_dir() / "checkpoint.json"
         if parts and ckpt.exists():

@@ -11,8 +11,8 @@ import torch
 
 from diffskill_ros.evaluation.config import EvalConfig
 from diffskill_ros.losses import ShapeMetric, success
-from diffskill_ros.planning import (ExecutorConfig, SkillExecutor, execute_plan, models_policy, plan_with_models,
-                                    subgoal_images)
+from diffskill_ros.planning import (ExecutorConfig, SkillExecutor, execute_plan, models_policy, plan_goal_images,
+                                    plan_with_models)
 from diffskill_ros.planning.execute import ExecutionTrace, Frame
 
 
@@ -141,7 +141,8 @@ class EpisodeRunner:
             else:
                 seqs = None if m == "diffskill" else [self.tool_sequence(configuration.index)]
                 res = plan_with_models(self.models, obs, goal_obs, _with_horizon(cfg.planner, self.H), seqs)
-                plan, subgoals = plan_summary(res, self.names), subgoal_images(self.models, res.latents)
+                plan = plan_summary(res, self.names)
+                subgoals = plan_goal_images(self.models, res.latents, goal, cfg.planner)
                 policy, tools = models_policy(self.models), list(res.tools)
                 goals = [self.observe(subgoals[0][i], subgoals[1][i]) for i in range(self.H)]
             if plan is None:

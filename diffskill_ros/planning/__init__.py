@@ -21,6 +21,7 @@ _WHERE = {
     "AdamResult": "planner", "adam_optimize": "planner", "project_ball": "planner",
     "PlanResult": "search", "SequenceResult": "search", "plan_with_models": "search", "score_terms": "search",
     "search_plans": "search", "subgoal_images": "search", "tool_sequences": "search",
+    "plan_goal_images": "search", "rerank_reencoded": "search",
 }
 __all__ = sorted(_WHERE)
 __getattr__ = lazy_attributes(__name__, _WHERE)

@@ -33,6 +33,10 @@ class PlannerConfig:
             are then judged on latents of images they could have seen, not on the optimised
             latents, where (LiftSpread, session 8) the reward head saturated at R >= 0 and every
             sequence tied. Costs M x K^H x H decodes and encodes.
+        last_subgoal: what the plan's last skill is given as its goal image: 'decoded' (the
+            reference: G(z_H), like every other subgoal) or 'goal' (the goal image itself; z_H is
+            optimised toward the goal anyway, and G(z_H) is a blurred copy of it). See
+            :func:`~diffskill_ros.planning.search.plan_goal_images`.
         seed: seed of the initial latents (planning is deterministic for a fixed seed and
             thread count).
         batch_sequences: optimise all K^H sequences in one batch (same result, faster).
@@ -56,6 +60,7 @@ class PlannerConfig:
     objective: str = "product"
     fused: bool = True
     rerank: int = 0
+    last_subgoal: str = "decoded"
 
     def __post_init__(self) -> None:
         if self.horizon < 0 or self.n_seeds < 1 or self.iterations < 0 or self.top_k < 1:
@@ -64,6 +69,8 @@ class PlannerConfig:
             raise ValueError(f"need lr > 0, max_sq_norm > 0, feasibility_floor >= 0, reward_scale >= 0; got {self}")
         if self.dtype not in ("float32", "bfloat16", "auto"):
             raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'auto', got {self.dtype!r}")
+        if self.last_subgoal not in ("decoded", "goal"):
+            raise ValueError(f"last_subgoal must be 'decoded' or 'goal', got {self.last_subgoal!r}")
         if self.rerank < 0:
             raise ValueError(f"rerank must be >= 0, got {self.rerank}")
         if self.objective not in ("product", "log"):

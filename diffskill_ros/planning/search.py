@@ -292,3 +292,29 @@ def subgoal_images(models, latents: torch.Tensor) -> tuple[np.ndarray, np.ndarra
     ROS alike (an ``rgb8`` + ``32FC1`` image pair carries them exactly).
     """
     return models.normalization.tensor_to_rgbd(models.decode(latents.reshape(-1, latents.shape[-1])))
+
+
+def plan_goal_images(models, latents: torch.Tensor, goal: tuple[np.ndarray, np.ndarray],
+                     cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The goal image of each of a plan's skills: its decoded subgoals (:func:`subgoal_images`),
+    the last replaced by the goal image itself when ``cfg.last_subgoal == 'goal'``.
+
+    Args:
+        models: the planning models.
+        latents: (H, D) the plan's subgoals.
+        goal: the goal's (uint8 rgb (h, w, 3), metric depth float32 (h, w)), what the planner got.
+        cfg: planner settings.
+
+    Returns:
+        (rgb uint8 (H, h, w, 3), depth float32 (H, h, w)); what planner_node publishes and the
+        policy is given, in process and through ROS alike.
+    """
+    rgb, depth = subgoal_images(models, latents)
+    if cfg.last_subgoal == "goal":
+        g_rgb, g_depth = np.asarray(goal[0], np.uint8), np.asarray(goal[1], np.float32)
+        if g_rgb.shape != rgb.shape[1:] or g_depth.shape != depth.shape[1:]:
+            raise ValueError(f"goal images {g_rgb.shape} / {g_depth.shape} do not match the subgoals "
+                             f"{rgb.shape[1:]} / {depth.shape[1:]}")
+        rgb, depth = rgb.copy(), depth.copy()
+        rgb[-1], depth[-1] = g_rgb, g_depth
+    return rgb, depth
