@@ -36,6 +36,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from diffskill_ros.data.trajectory import atomic_write_bytes
 from diffskill_ros.rl.config import RLConfig
 from diffskill_ros.rl.envs import DiffSkillEnv
 
@@ -50,16 +51,8 @@ def versions() -> dict[str, str]:
             "torch": torch.__version__, "numpy": np.__version__}
 
 
-def _atomic(write: Callable[[str], None], dest: Path, suffix: str) -> None:
-    """Run ``write(tmp)`` on a temporary path next to ``dest`` (ending in ``suffix``, which SB3's
-    savers would otherwise append), then rename it onto ``dest``."""
-    tmp = dest.with_name(f".{dest.name}.tmp{suffix}")
-    write(str(tmp))
-    os.replace(tmp, dest)
-
-
 def _write_json(path: Path, obj: Any) -> None:
-    _atomic(lambda p: Path(p).write_text(json.dumps(obj, indent=2)), path, ".json")
+    atomic_write_bytes(path, lambda f: f.write(json.dumps(obj, indent=2).encode()))
 
 
 def _latest_checkpoint(out: Path) -> dict[str, Any] | None:
@@ -106,15 +99,20 @@ def _load_checkpoint(cfg: RLConfig, env, folder: Path, latest: dict[str, Any]):
     cls = SAC if cfg.algo == "sac" else TD3
     model = cls.load(str(folder / latest["model"]), env=env, device=cfg.device)
     model.load_replay_buffer(str(folder / latest["replay_buffer"]))
-    if cfg.algo == "td3" and model.action_noise is None and cfg.action_noise > 0:
-        model.action_noise = make_model(cfg, env).action_noise
+    if cfg.algo == "td3" and model.action_noise is None:
+        model.action_noise = _action_noise(cfg, env.action_space.shape[0])
     return model
+
+
+def _action_noise(cfg: RLConfig, n: int):
+    """TD3's Gaussian exploration noise on n action dims (None when ``cfg.action_noise`` is 0)."""
+    from stable_baselines3.common.noise import NormalActionNoise
+    return NormalActionNoise(np.zeros(n), cfg.action_noise * np.ones(n)) if cfg.action_noise > 0 else None
 
 
 def make_model(cfg: RLConfig, env, tensorboard_log: str | None = None):
     """The SB3 SAC/TD3 model of ``cfg`` on a (vectorised) env, with :class:`DiffSkillCNNExtractor`."""
     from stable_baselines3 import SAC, TD3
-    from stable_baselines3.common.noise import NormalActionNoise
 
     from diffskill_ros.rl.features import DiffSkillCNNExtractor
 
@@ -133,9 +131,7 @@ def make_model(cfg: RLConfig, env, tensorboard_log: str | None = None):
     if cfg.algo == "sac":
         ent = cfg.ent_coef if cfg.ent_coef.startswith("auto") else float(cfg.ent_coef)
         return SAC("MultiInputPolicy", env, ent_coef=ent, **common)
-    n = env.action_space.shape[0]
-    noise = NormalActionNoise(np.zeros(n), cfg.action_noise * np.ones(n)) if cfg.action_noise > 0 else None
-    return TD3("MultiInputPolicy", env, action_noise=noise, policy_delay=cfg.policy_delay,
+    return TD3("MultiInputPolicy", env, action_noise=_action_noise(cfg, env.action_space.shape[0]), policy_delay=cfg.policy_delay,
                target_policy_noise=cfg.target_policy_noise, target_noise_clip=cfg.target_noise_clip, **common)
 
 
@@ -295,8 +291,8 @@ def train_rl(cfg: RLConfig, out: str | os.PathLike) -> dict[str, Any]:
             n = self.model.num_timesteps
             if n % self.every < cfg.n_envs and n > resumed_from:
                 name = f"model_{n}_steps.zip"
-                _atomic(self.model.save, self.folder / name, ".zip")
-                _atomic(self.model.save_replay_buffer, self.folder / "replay_buffer.pkl", ".pkl")
+                atomic_write_bytes(self.folder / name, self.model.save)  # SB3 savers take a file object
+                atomic_write_bytes(self.folder / "replay_buffer.pkl", self.model.save_replay_buffer)
                 _write_json(self.folder / "latest.json", {"steps": int(n), "model": name,
                                                           "replay_buffer": "replay_buffer.pkl"})
             return True
@@ -309,7 +305,7 @@ def train_rl(cfg: RLConfig, out: str | os.PathLike) -> dict[str, Any]:
         model.learn(total_timesteps=cfg.steps - resumed_from, callback=CallbackList(callbacks),
                     reset_num_timesteps=latest is None, progress_bar=False)
     train_s = time.perf_counter() - t0
-    _atomic(model.save, out / "model.zip", ".zip")
+    atomic_write_bytes(out / "model.zip", model.save)
     timings = {k: sum(e.get_wrapper_attr("timings")[k] for e in env.envs) for k in ("sim", "render", "reward")}
     env.close()
 
