@@ -8,6 +8,8 @@ from pathlib import Path
 from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig
 
 #: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).
+_PLANNER_DEFAULTS_BEFORE_THEY_EXISTED = {"objective": "product", "rerank": 0, "last_subgoal": "decoded"}
+
 MAIN_METHODS = ("diffskill", "trajopt_oracle", "bc", "sac", "td3")
 ABLATION_METHODS = ("single_tool_a", "single_tool_b", "no_discrete_planning", "direct_execution_random",
                     "direct_execution_oracle")
@@ -116,15 +118,14 @@ class EvalConfig:
         d = dataclasses.asdict(self)
         for k in ("configs", "start", "out", "figure", "video", "fps", "models"):
             d.pop(k)
-        if d["planner"].get("objective") == "product":
-            d["planner"].pop("objective")  # the default before it existed: older episodes stay valid
+        # planner settings added later are hashed only when they differ from the behaviour they
+        # added to, so older episodes stay valid
+        for k, before in _PLANNER_DEFAULTS_BEFORE_THEY_EXISTED.items():
+            if d["planner"].get(k) == before:
+                d["planner"].pop(k)
         # how the gradient is computed (fused or autograd) is not a setting of the result: the same
         # loss, equal up to float rounding, like the thread count (which is not hashed either)
         d["planner"].pop("fused", None)
-        if d["planner"].get("rerank") == 0:
-            d["planner"].pop("rerank")  # off, as before it existed
-        if d["planner"].get("last_subgoal") == "decoded":
-            d["planner"].pop("last_subgoal")  # the reference, as before it existed
         parts = self.model_parts()
         ckpt = self.models_dir() / "checkpoint.json"
         if parts and ckpt.exists():

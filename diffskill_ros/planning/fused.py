@@ -25,6 +25,8 @@ from typing import Callable, Sequence
 import torch
 from torch import nn
 
+from diffskill_ros.models.mlp import pair_features
+
 LossTerms = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
@@ -71,13 +73,9 @@ class FrozenMLP:
 _relu_backward = torch.ops.aten.threshold_backward  # (grad, relu output, 0) -> grad where output > 0, else 0
 
 
-def _pair(z_t: torch.Tensor, z_g: torch.Tensor) -> torch.Tensor:
-    """[z_t, z_g, z_g - z_t] (c, 3D), as :func:`~diffskill_ros.models.mlp.pair_features`."""
-    return torch.cat([z_t, z_g, z_g - z_t], dim=-1)
-
-
 def _unpair(g: torch.Tensor, D: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Gradient w.r.t. the pair features (c, 3D) -> gradients w.r.t. (z_t, z_g), each (c, D)."""
+    """Gradient w.r.t. :func:`~diffskill_ros.models.mlp.pair_features` (c, 3D) -> gradients w.r.t.
+    (z_t, z_g), each (c, D)."""
     d = g[:, 2 * D:]
     return g[:, :D] - d, g[:, D:2 * D] + d
 
@@ -146,8 +144,8 @@ class FusedHeadsLoss:
         """Loss (c,) of one chunk z (c, H, D); adds its gradient into ``grad`` (c, H, D) in place."""
         c, H, D = z.shape
         prev = [z_obs.expand(c, D)] + [z[:, i - 1] for i in range(1, H)]
-        feas = [self.feasibility[k].forward(_pair(prev[i], z[:, i])) for i, k in enumerate(tools)]
-        rew = self.reward.forward(_pair(z[:, -1], z_goal.expand(c, D)))
+        feas = [self.feasibility[k].forward(pair_features(prev[i], z[:, i])) for i, k in enumerate(tools)]
+        rew = self.reward.forward(pair_features(z[:, -1], z_goal.expand(c, D)))
         logits = torch.cat([f[0] for f in feas], dim=1).requires_grad_(True)   # (c, H)
         r_std = rew[0][:, 0].clone().requires_grad_(True)                        # (c,)
         with torch.enable_grad():
