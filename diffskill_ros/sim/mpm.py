@@ -97,6 +97,21 @@ def _bspline(fx):
     return w, dw
 
 
+@ti.func
+def _columns(A):
+    """The three columns of a 3x3 matrix, as vectors."""
+    return (ti.Vector([A[0, 0], A[1, 0], A[2, 0]]), ti.Vector([A[0, 1], A[1, 1], A[2, 1]]),
+            ti.Vector([A[0, 2], A[1, 2], A[2, 2]]))
+
+
+@ti.func
+def _scale_columns(A, d):
+    """A @ diag(d) for a 3x3 A and a 3-vector d."""
+    return ti.Matrix([[A[0, 0] * d[0], A[0, 1] * d[1], A[0, 2] * d[2]],
+                      [A[1, 0] * d[0], A[1, 1] * d[1], A[1, 2] * d[2]],
+                      [A[2, 0] * d[0], A[2, 1] * d[1], A[2, 2] * d[2]]])
+
+
 @ti.data_oriented
 class MPMSolver:
     """Fields and kernels for one action step of S substeps.
@@ -355,11 +370,11 @@ class MPMSolver:
             sig_new = ti.exp(eps - (dgamma / nrm) * eps_hat)
         U = self.U[s, p]
         V = self.V[s, p]
-        F_new = U @ ti.Matrix([[sig_new[0], 0.0, 0.0], [0.0, sig_new[1], 0.0], [0.0, 0.0, sig_new[2]]]) @ V.transpose()
-        self.F[s + 1, p] = F_new
-        R = U @ V.transpose()
+        US = _scale_columns(U, sig_new)
+        self.F[s + 1, p] = US @ V.transpose()
         J = sig_new[0] * sig_new[1] * sig_new[2]
-        tau = 2.0 * self._mu * (F_new - R) @ F_new.transpose() + \
+        # (F_new - R) F_new^T = U (D - I) V^T V D U^T = U (D - I) D U^T (V orthonormal): no V.
+        tau = (2.0 * self._mu) * _scale_columns(U, (sig_new - 1.0) * sig_new) @ U.transpose() + \
             ti.Matrix.identity(self.real, 3) * self._lam * J * (J - 1.0)
         self.affine[s, p] = (-self._dt * self._p_vol * 4.0 * self._inv_dx * self._inv_dx) * tau + \
             self._p_mass * self.C[s, p]
@@ -400,14 +415,22 @@ class MPMSolver:
     def _p2g_at(self, s, p):
         base, fx = self._stencil(self.x[s, p])
         w, _ = _bspline(fx)
-        mv = self._p_mass * self.v[s, p]
-        A = self.affine[s, p]
-        for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
-            off = ti.Vector([i, j, k])
-            dpos = (ti.cast(off, self.real) - fx) * self._dx
-            weight = w[i][0] * w[j][1] * w[k][2]
-            self.grid_mv[s, base + off] += weight * (mv + A @ dpos)
-            self.grid_m[s, base + off] += weight * self._p_mass
+        # Node (i, j, k) gets weight * (mv + A (off - fx) dx). The part that does not depend on
+        # the node and A's columns are hoisted, and the sums are built up along the stencil's
+        # axes: ~12 flops a node instead of ~25 (P2G was ~25% of the forward).
+        Ad = self.affine[s, p] * self._dx
+        b = self._p_mass * self.v[s, p] - Ad @ fx
+        a0, a1, a2 = _columns(Ad)
+        for i in ti.static(range(3)):
+            bi = b + ti.static(float(i)) * a0
+            for j in ti.static(range(3)):
+                bij = bi + ti.static(float(j)) * a1
+                wij = w[i][0] * w[j][1]
+                for k in ti.static(range(3)):
+                    weight = wij * w[k][2]
+                    node = base + ti.Vector([i, j, k])
+                    self.grid_mv[s, node] += weight * (bij + ti.static(float(k)) * a2)
+                    self.grid_m[s, node] += weight * self._p_mass
 
     @ti.kernel
     def p2g(self, s: ti.i32, n: ti.i32):
@@ -568,17 +591,31 @@ class MPMSolver:
     def _g2p_at(self, s, p):
         base, fx = self._stencil(self.x[s, p])
         w, _ = _bspline(fx)
+        # v = sum_n w_n g_n and C = 4/dx sum_n w_n g_n (off_n - fx)^T = 4/dx (M - v fx^T), where
+        # column d of M is sum_n w_n g_n off_n[d]: partial sums along the stencil's axes build v
+        # and M with ~10 flops a node instead of ~20.
         new_v = ti.Vector([0.0, 0.0, 0.0])
-        new_C = ti.Matrix.zero(self.real, 3, 3)
-        for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
-            off = ti.Vector([i, j, k])
-            dpos = ti.cast(off, self.real) - fx
-            g_v = self.grid_v[s, base + off]
-            weight = w[i][0] * w[j][1] * w[k][2]
-            new_v += weight * g_v
-            new_C += (4.0 * self._inv_dx * weight) * g_v.outer_product(dpos)
+        m0 = ti.Vector([0.0, 0.0, 0.0])
+        m1 = ti.Vector([0.0, 0.0, 0.0])
+        m2 = ti.Vector([0.0, 0.0, 0.0])
+        for i in ti.static(range(3)):
+            si = ti.Vector([0.0, 0.0, 0.0])
+            for j in ti.static(range(3)):
+                wij = w[i][0] * w[j][1]
+                sij = ti.Vector([0.0, 0.0, 0.0])
+                for k in ti.static(range(3)):
+                    wg = (wij * w[k][2]) * self.grid_v[s, base + ti.Vector([i, j, k])]
+                    sij += wg
+                    if ti.static(k > 0):
+                        m2 += ti.static(float(k)) * wg
+                si += sij
+                if ti.static(j > 0):
+                    m1 += ti.static(float(j)) * sij
+            new_v += si
+            if ti.static(i > 0):
+                m0 += ti.static(float(i)) * si
         self.v[s + 1, p] = new_v
-        self.C[s + 1, p] = new_C
+        self.C[s + 1, p] = (4.0 * self._inv_dx) * (ti.Matrix.cols([m0, m1, m2]) - new_v.outer_product(fx))
         xn = self.x[s, p] + self._dt * new_v
         self.x[s + 1, p] = ti.min(ti.max(xn, ti.Vector(self._lo_clamp)), ti.Vector(self._hi_clamp))
 
@@ -739,19 +776,37 @@ class MPMSolver:
                 gx1[d] = 0.0
         gv = self.v.grad[s + 1, p] + self._dt * gx1
         gC = self.C.grad[s + 1, p]
+        # Node n gets w_n h_n with h_n = gv + c (off_n - fx), c = 4/dx gC; built up along the
+        # stencil's axes from h0 = gv - c fx and c's columns. d/dfx of the weights contracts with
+        # q_n = g_n . h_n; grad_w_n = (dw_i w_j w_k, w_i dw_j w_k, w_i w_j dw_k) is factored into
+        # partial sums over k, then j, so each node costs ~15 flops instead of ~35.
+        c = (4.0 * self._inv_dx) * gC
+        c0, c1, c2 = _columns(c)
+        h0 = gv - c @ fx
         gfx = ti.Vector([0.0, 0.0, 0.0])
-        for i, j, k in ti.static(ti.ndrange(3, 3, 3)):
-            off = ti.Vector([i, j, k])
-            dpos = ti.cast(off, self.real) - fx
-            g_v = self.grid_v[s, base + off]
-            weight = w[i][0] * w[j][1] * w[k][2]
-            grad_w = ti.Vector([dw[i][0] * w[j][1] * w[k][2], w[i][0] * dw[j][1] * w[k][2],
-                                w[i][0] * w[j][1] * dw[k][2]])
-            cdot = gC @ dpos
-            self.grid_v.grad[s, base + off] += weight * (gv + 4.0 * self._inv_dx * cdot)
-            gfx += (gv.dot(g_v) + 4.0 * self._inv_dx * g_v.dot(cdot)) * grad_w
-        # sum_i w_i gC^T g_v_i = gC^T new_v (new_v = sum_i w_i g_v_i, the forward's result).
-        gfx -= (4.0 * self._inv_dx) * (gC.transpose() @ new_v)
+        for i in ti.static(range(3)):
+            hi = h0 + ti.static(float(i)) * c0
+            aw_i = 0.0  # sum_j w_j sum_k w_k q
+            ad_i = 0.0  # sum_j dw_j sum_k w_k q
+            bd_i = 0.0  # sum_j w_j sum_k dw_k q
+            for j in ti.static(range(3)):
+                hij = hi + ti.static(float(j)) * c1
+                wij = w[i][0] * w[j][1]
+                qw = 0.0
+                qd = 0.0
+                for k in ti.static(range(3)):
+                    node = base + ti.Vector([i, j, k])
+                    h = hij + ti.static(float(k)) * c2
+                    q = self.grid_v[s, node].dot(h)
+                    self.grid_v.grad[s, node] += (wij * w[k][2]) * h
+                    qw += w[k][2] * q
+                    qd += dw[k][2] * q
+                aw_i += w[j][1] * qw
+                ad_i += dw[j][1] * qw
+                bd_i += w[j][1] * qd
+            gfx += ti.Vector([dw[i][0] * aw_i, w[i][0] * ad_i, w[i][0] * bd_i])
+        # The explicit -fx in (off - fx): sum_n w_n (-c^T g_n) = -c^T new_v.
+        gfx -= c.transpose() @ new_v
         self.x.grad[s, p] += gx1 + self._inv_dx * gfx
 
     @ti.func
@@ -764,28 +819,55 @@ class MPMSolver:
         # (a gather). G2P's adjoint stays unrolled: its atomic scatter is slower as a loop.
         W = ti.Matrix.rows([w[0], w[1], w[2]])
         dW = ti.Matrix.rows([dw[0], dw[1], dw[2]])
-        mv = self._p_mass * self.v[s, p]
         A = self.affine[s, p]
-        sw = ti.Vector([0.0, 0.0, 0.0])  # sum of weight * grid_mv.grad over the stencil
-        gA = ti.Matrix.zero(self.real, 3, 3)
+        # Forward: node n gets w_n u_n, u_n = mv + A (off_n - fx) dx = b + i a0 + j a1 + k a2, and
+        # w_n p_mass. With q_n = gmv_n . u_n + gm_n p_mass: d/dv = p_mass sw (sw = sum w_n gmv_n),
+        # d/dA = dx (M - sw fx^T) with M[:, d] = sum_n w_n gmv_n off_n[d], and d/dfx = sum_n q_n
+        # grad_w_n - dx A^T sw. Partial sums over k, then j, as in _g2p_grad_at.
+        Ad = A * self._dx
+        b0 = self._p_mass * self.v[s, p] - Ad @ fx
+        a0, a1, a2 = _columns(Ad)
+        sw = ti.Vector([0.0, 0.0, 0.0])
+        m0 = ti.Vector([0.0, 0.0, 0.0])
+        m1 = ti.Vector([0.0, 0.0, 0.0])
+        m2 = ti.Vector([0.0, 0.0, 0.0])
         gfx = ti.Vector([0.0, 0.0, 0.0])
         # Nested loops rather than ndrange(3, 3, 3): see _clear_box.
         for i in range(3):
+            fi = ti.cast(i, self.real)
+            ui = b0 + fi * a0
+            si = ti.Vector([0.0, 0.0, 0.0])
+            aw_i = 0.0
+            ad_i = 0.0
+            bd_i = 0.0
             for j in range(3):
+                fj = ti.cast(j, self.real)
+                uij = ui + fj * a1
+                wij = W[i, 0] * W[j, 1]
+                sij = ti.Vector([0.0, 0.0, 0.0])
+                qw = 0.0
+                qd = 0.0
                 for k in range(3):
-                    off = ti.Vector([i, j, k])
-                    dpos = (ti.cast(off, self.real) - fx) * self._dx
-                    weight = W[i, 0] * W[j, 1] * W[k, 2]
-                    grad_w = ti.Vector([dW[i, 0] * W[j, 1] * W[k, 2], W[i, 0] * dW[j, 1] * W[k, 2],
-                                        W[i, 0] * W[j, 1] * dW[k, 2]])
-                    gmv = self.grid_mv.grad[s, base + off]
-                    gm = self.grid_m.grad[s, base + off]
-                    sw += weight * gmv
-                    gA += weight * gmv.outer_product(dpos)
-                    gfx += (gmv.dot(mv + A @ dpos) + gm * self._p_mass) * grad_w
-        # The terms linear in weight * gmv, summed once: sum_i w_i A^T gmv_i = A^T sw.
+                    fk = ti.cast(k, self.real)
+                    node = base + ti.Vector([i, j, k])
+                    gmv = self.grid_mv.grad[s, node]
+                    wg = (wij * W[k, 2]) * gmv
+                    sij += wg
+                    m2 += fk * wg
+                    q = gmv.dot(uij + fk * a2) + self.grid_m.grad[s, node] * self._p_mass
+                    qw += W[k, 2] * q
+                    qd += dW[k, 2] * q
+                si += sij
+                m1 += fj * sij
+                aw_i += W[j, 1] * qw
+                ad_i += dW[j, 1] * qw
+                bd_i += W[j, 1] * qd
+            sw += si
+            m0 += fi * si
+            gfx += ti.Vector([dW[i, 0] * aw_i, W[i, 0] * ad_i, W[i, 0] * bd_i])
+        gA = self._dx * (ti.Matrix.cols([m0, m1, m2]) - sw.outer_product(fx))
         gv = self._p_mass * sw
-        gfx -= self._dx * (A.transpose() @ sw)
+        gfx -= Ad.transpose() @ sw
         self.v.grad[s, p] += gv
         self.affine.grad[s, p] += gA
         self.x.grad[s, p] += self._inv_dx * gfx
