@@ -873,15 +873,15 @@ class MPMSolver:
         self.x.grad[s, p] += self._inv_dx * gfx
 
     @ti.func
-    def _svd_adjoint(self, U, sg, V, gU, gV, gs):
-        """Adjoint of F = U diag(sig) V^T given U/sig/V grads, in the split form that is exact at F = I.
+    def _svd_adjoint(self, U, sg, V, J, K, gs):
+        """Adjoint of F = U diag(sig) V^T given J = U^T gU, K = V^T gV and g_sig, in the split form
+        that is exact at F = I.
 
-        gF = U (diag(g_sig) + M) V^T, with J = U^T gU, K = V^T gV, a = J - J^T, b = K - K^T and
+        gF = U (diag(g_sig) + M) V^T, with a = J - J^T, b = K - K^T and
         M_ij = 0.5 (a_ij + b_ij) / (s_j - s_i) + 0.5 (a_ij - b_ij) / (s_i + s_j) for i != j
-        (gaps clamped to |s_j - s_i| >= 1e-6).
+        (gaps clamped to |s_j - s_i| >= 1e-6). Only the skew parts of J and K matter, so any
+        extension of the loss off the rotations gives the same gF.
         """
-        J = U.transpose() @ gU
-        K = V.transpose() @ gV
         a = J - J.transpose()
         b = K - K.transpose()
         M = ti.Matrix.zero(self.real, 3, 3)
@@ -906,6 +906,11 @@ class MPMSolver:
         adjoints so that one kernel per substep holds all particle adjoints (each Taichi launch
         costs ~25 us of Python here, several times the work of a pointwise loop). Recomputes the
         forward of :meth:`_plasticity_stress_at` from the tape (U, sig, V).
+
+        In terms of U, D = diag(sn) and V, as the forward computes them: F_new = U D V^T and
+        tau = 2 mu U (D - I) D U^T + lam J (J - 1) I. Then with G = gF_new V, P = U^T G and
+        Q = U^T (g_tau + g_tau^T) U: U^T gU = P D + 2 mu Q (D - I) D, V^T gV = P^T D and
+        g_sn = diag(P) + mu diag(Q) (2 sn - 1) + g_J dJ/dsn (~270 flops instead of ~560).
         """
         U = self.U[s, p]
         V = self.V[s, p]
@@ -917,21 +922,18 @@ class MPMSolver:
         dgamma = nrm - self._yield / (2.0 * self._mu)
         k = ti.max(dgamma, 0.0) / nrm
         sn = ti.exp(eps - k * eh)
-        D = ti.Matrix([[sn[0], 0.0, 0.0], [0.0, sn[1], 0.0], [0.0, 0.0, sn[2]]])
-        Vt = V.transpose()
-        F_new = U @ D @ Vt
-        R = U @ Vt
         J = sn[0] * sn[1] * sn[2]
-        # affine = c_tau tau + p_mass C, tau = 2 mu (F_new - R) F_new^T + lam J (J - 1) I.
         gA = self.affine.grad[s, p]
         g_tau = (-self._dt * self._p_vol * 4.0 * self._inv_dx * self._inv_dx) * gA
-        gF_new = self.F.grad[s + 1, p] + (2.0 * self._mu) * (g_tau @ F_new + g_tau.transpose() @ (F_new - R))
-        gR = (-2.0 * self._mu) * (g_tau @ F_new)
+        P = U.transpose() @ (self.F.grad[s + 1, p] @ V)
+        Q = U.transpose() @ (g_tau + g_tau.transpose()) @ U
+        e = (sn - 1.0) * sn
+        Jm = _scale_columns(P, sn) + (2.0 * self._mu) * _scale_columns(Q, e)
+        Km = _scale_columns(P.transpose(), sn)
         gJ = self._lam * (2.0 * J - 1.0) * g_tau.trace()
-        W = U.transpose() @ gF_new @ V
-        gU = gF_new @ V @ D + gR @ V
-        gV = gF_new.transpose() @ U @ D + gR.transpose() @ U
-        g_sn = ti.Vector([W[0, 0] + gJ * sn[1] * sn[2], W[1, 1] + gJ * sn[0] * sn[2], W[2, 2] + gJ * sn[0] * sn[1]])
+        g_sn = ti.Vector([P[0, 0] + self._mu * Q[0, 0] * (2.0 * sn[0] - 1.0) + gJ * sn[1] * sn[2],
+                          P[1, 1] + self._mu * Q[1, 1] * (2.0 * sn[1] - 1.0) + gJ * sn[0] * sn[2],
+                          P[2, 2] + self._mu * Q[2, 2] * (2.0 * sn[2] - 1.0) + gJ * sn[0] * sn[1]])
         # sn = exp(eps - k eh), k = max(nrm - tau_Y / (2 mu), 0) / nrm.
         g_e = g_sn * sn
         g_k = -eh.dot(g_e)
@@ -943,7 +945,7 @@ class MPMSolver:
         for d in ti.static(range(3)):
             if sig[d] > self._min_sig:
                 g_sig[d] = g_eps[d] / m[d]
-        gF_tmp = self._svd_adjoint(U, sig, V, gU, gV, g_sig)
+        gF_tmp = self._svd_adjoint(U, sig, V, Jm, Km, g_sig)
         # F_tmp = (I + dt C) F.
         C = self.C[s, p]
         self.C.grad[s, p] += self._p_mass * gA + self._dt * gF_tmp @ self.F[s, p].transpose()
