@@ -807,7 +807,7 @@ class MPMSolver:
             gfx += ti.Vector([dw[i][0] * aw_i, w[i][0] * ad_i, w[i][0] * bd_i])
         # The explicit -fx in (off - fx): sum_n w_n (-c^T g_n) = -c^T new_v.
         gfx -= c.transpose() @ new_v
-        self.x.grad[s, p] += gx1 + self._inv_dx * gfx
+        self.x.grad[s, p] = gx1 + self._inv_dx * gfx  # the first write to x.grad[s] (see run_grad)
 
     @ti.func
     def _p2g_grad_at(self, s, p):
@@ -868,8 +868,8 @@ class MPMSolver:
         gA = self._dx * (ti.Matrix.cols([m0, m1, m2]) - sw.outer_product(fx))
         gv = self._p_mass * sw
         gfx -= Ad.transpose() @ sw
-        self.v.grad[s, p] += gv
-        self.affine.grad[s, p] += gA
+        self.v.grad[s, p] = gv  # first writes (see run_grad)
+        self.affine.grad[s, p] = gA
         self.x.grad[s, p] += self._inv_dx * gfx
 
     @ti.func
@@ -948,8 +948,8 @@ class MPMSolver:
         gF_tmp = self._svd_adjoint(U, sig, V, Jm, Km, g_sig)
         # F_tmp = (I + dt C) F.
         C = self.C[s, p]
-        self.C.grad[s, p] += self._p_mass * gA + self._dt * gF_tmp @ self.F[s, p].transpose()
-        self.F.grad[s, p] += (ti.Matrix.identity(self.real, 3) + self._dt * C).transpose() @ gF_tmp
+        self.C.grad[s, p] = self._p_mass * gA + self._dt * gF_tmp @ self.F[s, p].transpose()  # first writes
+        self.F.grad[s, p] = (ti.Matrix.identity(self.real, 3) + self._dt * C).transpose() @ gF_tmp
 
     @ti.func
     def _collide_vjp(self, s, c: ti.template(), xw, v, grad_m, g_out):
@@ -1133,18 +1133,9 @@ class MPMSolver:
                 self._g2p_grad_at(s - 1, p)
 
     @ti.kernel
-    def _zero_grads(self, n: ti.i32):
-        # Only what the backward reads: n particles (not the capacity), each substep's grid box.
-        # Nested loops, not ndrange (see _clear_box); the outer one is parallel unless serial.
-        ti.loop_config(serialize=self._serial)
-        for f in range(self.S + 2):
-            for p in range(n):
-                self.x.grad[f, p] = ti.Vector([0.0, 0.0, 0.0])
-                self.v.grad[f, p] = ti.Vector([0.0, 0.0, 0.0])
-                self.C.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
-                self.F.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
-                if f < self.S:
-                    self.affine.grad[f, p] = ti.Matrix.zero(self.real, 3, 3)
+    def _zero_grads(self):
+        # Only what the backward accumulates into: each substep's grid box and the collider
+        # poses. Particle grads need no zeroing: each is first assigned, then accumulated (run_grad).
         ti.loop_config(serialize=self._serial)
         for s in range(self.S):
             lo = ti.max(self.box[s, 0] - 1, 0)
@@ -1163,7 +1154,7 @@ class MPMSolver:
 
     def zero_grads(self) -> None:
         """Zero the gradients the backward pass accumulates into (after the forward recompute)."""
-        self._launch.zero_grads(self.n)
+        self._launch.zero_grads()
 
     def run_grad(self) -> None:
         """Backward of a whole action step: grads at frame S -> grads at frame 0 and collider poses.
@@ -1173,6 +1164,11 @@ class MPMSolver:
         Measured on LiftSpread (cpu profile, cold cache): these two kernels 25 + 72 s; both loops
         in one kernel per substep 180 s; the whole step in one kernel 238 s, to save ~0.5-0.9 ms
         of launches per step.
+
+        Particle grads are written before they are accumulated into, so they need no zeroing:
+        g2p's adjoint of substep s assigns x.grad[s] (in particle_grad(s + 1)); p2g's and the
+        pointwise adjoints of s assign v/affine.grad[s] and C/F.grad[s], then add to x.grad[s];
+        frame S's grads come from write_grad.
         """
         n, S, launch = self.n, self.S, self._launch
         particle_grad, grid_grad = launch.particle_grad, launch.grid_grad
