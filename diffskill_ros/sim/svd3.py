@@ -18,19 +18,37 @@ import taichi as ti
 #: needs up to ~6 sweeps, a warm start in the simulator usually 1.
 MAX_SWEEPS = 10
 
+#: f32 only: a rotation with d^2 > SMALL_ANGLE apq^2 (|tan theta| < ~0.016) takes the small-angle
+#: formulas of :func:`_rotate` (2/3 of the rotations in LiftSpread and GatherTransport steps).
+SMALL_ANGLE = 4000.0
+
 
 @ti.func
-def _rotate(A, V, p: ti.template(), q: ti.template(), r: ti.template(), tol2, tiny):
+def _rotate(A, V, p: ti.template(), q: ti.template(), r: ti.template(), tol2, tiny, dt: ti.template()):
     """One Jacobi rotation zeroing A[p, q] of the symmetric A; V accumulates it (V <- V J)."""
     apq = A[p, q]
     done = 1
     if apq * apq > tol2 * ti.abs(A[p, p] * A[q, q]) + tiny:
         done = 0
         d = A[q, q] - A[p, p]
-        sgn = 1.0 if d >= 0 else -1.0
-        # t = tan(theta) of the rotation that zeroes A[p, q], the smaller of the two roots.
-        t = 2.0 * apq * sgn / (ti.abs(d) + ti.sqrt(d * d + 4.0 * apq * apq))
-        c = 1.0 / ti.sqrt(1.0 + t * t)
+        t = 0.0
+        c = 1.0
+        small = 0
+        if ti.static(dt == ti.f32):
+            small = SMALL_ANGLE * apq * apq < d * d
+        if small:
+            # Small angle (most rotations of a warm start, F changes little per substep): with
+            # r = 4 apq^2 / d^2 < 4 / SMALL_ANGLE, t = (apq / d)(1 - r / 4) and c = 1 - t^2 / 2 are
+            # within r^2 / 16 and 3 t^4 / 8 of the exact values: below f32 rounding, without the
+            # two square roots and a division.
+            t = apq / d
+            t *= 1.0 - t * t
+            c = 1.0 - 0.5 * t * t
+        else:
+            sgn = 1.0 if d >= 0 else -1.0
+            # t = tan(theta) of the rotation that zeroes A[p, q], the smaller of the two roots.
+            t = 2.0 * apq * sgn / (ti.abs(d) + ti.sqrt(d * d + 4.0 * apq * apq))
+            c = 1.0 / ti.sqrt(1.0 + t * t)
         sn = t * c
         arp, arq = A[r, p], A[r, q]
         A[p, p] -= t * apq
@@ -96,9 +114,9 @@ def svd3(F, V0, dt: ti.template()):
     A = B0.transpose() @ B0
     V = V0
     for _ in range(MAX_SWEEPS):
-        A, V, d0 = _rotate(A, V, 0, 1, 2, tol2, tiny)
-        A, V, d1 = _rotate(A, V, 0, 2, 1, tol2, tiny)
-        A, V, d2 = _rotate(A, V, 1, 2, 0, tol2, tiny)
+        A, V, d0 = _rotate(A, V, 0, 1, 2, tol2, tiny, dt)
+        A, V, d1 = _rotate(A, V, 0, 2, 1, tol2, tiny, dt)
+        A, V, d2 = _rotate(A, V, 1, 2, 0, tol2, tiny, dt)
         if d0 + d1 + d2 == 3:
             break
     A, V = _sort_pair(A, V, 0, 1)

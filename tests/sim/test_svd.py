@@ -118,3 +118,34 @@ def test_solver_with_jacobi_svd_matches_ti_svd():
         # ti.svd's own float64 error (~1e-10, above) dominates the difference.
         for got, want in zip(s.read_frame(s.HOME), ref.read_frame(ref.S)):
             assert np.abs(got - want).max() < (1e-7 if REAL == ti.f64 else 1e-4) * max(1.0, np.abs(want).max())
+
+
+@ti.kernel
+def _svd_batch_f32(F: ti.types.ndarray(dtype=ti.types.matrix(3, 3, ti.f32)),
+                   V0: ti.types.ndarray(dtype=ti.types.matrix(3, 3, ti.f32)),
+                   U: ti.types.ndarray(dtype=ti.types.matrix(3, 3, ti.f32)),
+                   S: ti.types.ndarray(dtype=ti.types.vector(3, ti.f32)),
+                   V: ti.types.ndarray(dtype=ti.types.matrix(3, 3, ti.f32))):
+    for i in range(F.shape[0]):
+        U[i], S[i], V[i] = svd3(F[i], V0[i], ti.f32)
+
+
+def test_float32_warm_start_small_angle_rotations():
+    """The f32 path (the simulator's default) with small-angle Jacobi rotations: a warm start a
+    little off the true V, as from the previous substep, still gives an SVD to f32 accuracy."""
+    rng = np.random.default_rng(3)
+    n = 2000
+    F = _cases(n, seed=4)["dough"]
+    _, _, Vt = np.linalg.svd(F)
+    W = rng.normal(size=(n, 3, 3))
+    V0 = np.linalg.qr(Vt.transpose(0, 2, 1) @ (np.eye(3) + 1e-3 * (W - W.transpose(0, 2, 1))))[0]
+    V0[np.linalg.det(V0) < 0, :, 2] *= -1  # proper rotations
+    f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
+    U, S, V = np.zeros((n, 3, 3), np.float32), np.zeros((n, 3), np.float32), np.zeros((n, 3, 3), np.float32)
+    _svd_batch_f32(f32(F), f32(V0), U, S, V)
+    U, S, V = (a.astype(np.float64) for a in (U, S, V))
+    rec = np.abs(U @ (S[:, :, None] * V.transpose(0, 2, 1)) - F).max() / np.abs(F).max()
+    assert rec < 2e-5, rec
+    for Q in (U, V):
+        assert np.abs(Q.transpose(0, 2, 1) @ Q - np.eye(3)).max() < 2e-5
+    assert np.abs(S - np.linalg.svd(F, compute_uv=False)).max() < 2e-5
