@@ -61,7 +61,7 @@ loss: {sinkhorn_p: 1, sinkhorn_blur: 0.001, subsample: 500, contact_weight: 0.00
 #    `clearance` above the board top (original: 1 cm inside the board).
 generator:
   kind: gather_transport
-  version: "1"
+  version: "2"                     # 2: 20 particles per clump at the cpu and tiny profiles
   clearance: 0.002                 # m between the dough and the surface it rests on
   sampling: jittered               # sphere / dome sampling; original: uniform
   particles_by_profile: {}         # explicit counts per profile name (board spheres); else density
@@ -74,7 +74,14 @@ generator:
   scatter_xz_hi: [0.76, 0.62]      # m, original pos_max
   scatter_height: [0.003, 0.008]   # m, seed y above floor + clearance (original y 0.02-0.035, +0.1, dropped)
   n_seeds: 40
-  copies_per_seed: 50              # 2000 particles in every profile, as the original
+  copies_per_seed: 50              # 2000 particles, as the original (the paper profile)
+  # Ours: 800 particles at the cpu profile (and tiny). 2000 particles in the scatter's ~1.5e-4 m^3
+  # are ~120 per cpu cell, 20x the other tasks' 6; the 50-step forward + backward costs ~2.5x
+  # less at 800. Measured (4 scatters, the scripted gripper of tasks/gather_sim.py, 70 steps):
+  # the gathered dough of 800 particles (a subset of the 2000's clumps) is within Sinkhorn
+  # 0.0020-0.0025 m of the 2000's, against 0.0024-0.0033 m between two disjoint 800-subsets and
+  # 0.046-0.059 m that the gripper moves it; extents agree within 1.3 cm (docs/SIMULATOR.md).
+  copies_per_seed_by_profile: {cpu: 20, tiny: 20}
   sigma: 0.004                     # m
   y_noise_scale: 0.2
   seed_volume: 3.8147e-6           # m^3, nominal dough volume per clump: one original grid cell (1/64)^3

@@ -308,13 +308,13 @@ class ToolRig:
                     raise ValueError(f"tool {t.name} may only collide with static boxes, not {other!r}")
             samples[t.name] = box_sample_points(t.size)
         # Per sampled tool: its surface samples (P, 3), the (centre, half-extents) of the static
-        # boxes it must stay out of, and how far from its pose a sample can be (m; a gripper's
-        # fingers sit up to half the widest gap away); numpy here, converted once per array
-        # namespace in _geometry.
+        # boxes it must stay out of, and how far a sample can be from its box's centre (m; the
+        # tool's pose, or for a gripper each finger's centre); numpy here, converted once per
+        # array namespace in _geometry.
         self._collision_np = {}
         for name, pts in samples.items():
             t = task.tool(name)
-            reach = float(np.linalg.norm(pts, axis=-1).max()) + (0.5 * max(t.gap[1:]) if t.shape == "gripper" else 0.0)
+            reach = float(np.linalg.norm(pts, axis=-1).max())
             boards = [(np.asarray(task.tool(o).init_pos, np.float64), np.asarray(task.tool(o).size[:3], np.float64))
                       for o in t.collides_with]
             self._collision_np[name] = (pts, boards, reach + 1e-9)
@@ -329,19 +329,24 @@ class ToolRig:
                                     for name, (pts, boards, reach) in self._collision_np.items()}
         return self._collision[key]
 
-    def _push_out_of_boards(self, tool: ToolSpec, geometry: tuple, p, q, x):
-        """Positions p (S+1, 3) shifted so that the tool's surface samples leave every board."""
+    def _push_out_of_boards(self, tool: ToolSpec, geometry: tuple, p, q, x) -> tuple:
+        """Positions p (S+1, 3) shifted so that the tool's surface samples leave every board.
+
+        Returns (p, fingers): a gripper's finger poses (centres (S+1, 2, 3), quats (S+1, 2, 4)),
+        computed here anyway, when no board needed a shift (p unchanged); else None.
+        """
         xp = array_namespace(p, q, x)
         pts, boards, reach = geometry
         world = None  # (S+1, P, 3) samples in the world frame, once needed
+        # Every sample lies within `reach` of its box's centre: the tool's pose, or each finger's.
+        centres, quats = finger_poses(p, q, x) if tool.shape == "gripper" else (p[:, None], None)  # (S+1, F, 3)
         for b_pos, b_half in boards:
-            # Every sample lies within `reach` of p: a tool that far from the board at every
-            # substep cannot touch it (most steps), and the samples are not needed.
-            gap = xp.maximum(xp.abs(p - b_pos) - b_half, 0.0)
+            # A tool that far from the board at every substep cannot touch it (most steps), and
+            # the samples are not needed. Exact: no sample is inside, so the shift would be 0.
+            gap = xp.maximum(xp.abs(centres - b_pos) - b_half, 0.0)
             if bool(xp.all(xp.sum(gap * gap, axis=-1) > reach * reach)):
                 continue
             if world is None and tool.shape == "gripper":
-                centres, quats = finger_poses(p, q, x)  # (S+1, 2, 3), (S+1, 2, 4)
                 world = xp.matmul(pts[None, None], xp.matrix_transpose(quat_to_matrix(quats))) + centres[:, :, None]
                 world = xp.reshape(world, (world.shape[0], -1, 3))
             elif world is None:
@@ -349,7 +354,8 @@ class ToolRig:
             shift = box_penetration_shift(world, b_pos, b_half)
             p = p + shift
             world = world + shift[:, None]
-        return p
+            centres = centres + shift[:, None]
+        return p, ((centres, quats) if world is None and tool.shape == "gripper" else None)
 
     def _still_poses(self, t: ToolSpec, pos, quat, aux, dtype) -> tuple:
         """(S+1)-substep poses of a tool at rest, computed in numpy, as torch tensors of ``dtype``."""
@@ -361,7 +367,7 @@ class ToolRig:
                           np.broadcast_to(xn, (self.S + 1, 1)))
         geometry = self._geometry(np, np.float64)
         if t.name in geometry:
-            pn = self._push_out_of_boards(t, geometry[t.name], pn, qn, xn)
+            pn = self._push_out_of_boards(t, geometry[t.name], pn, qn, xn)[0]
         return tuple(torch.from_numpy(np.ascontiguousarray(v)).to(dtype) for v in (pn, qn, xn))
 
     def initial_states(self, overrides: dict[str, np.ndarray] | None = None, numpy: bool = False
@@ -399,6 +405,7 @@ class ToolRig:
         xp = array_namespace(action)
         geometry = self._geometry(xp, action.dtype)
         poses: dict[str, ToolTensors] = {}
+        fingers: dict[str, tuple] = {}  # gripper finger poses, from the push-out when it made them
         for t in self.task.tools:
             pos, quat, aux = states[t.name]
             if t.name in still and isinstance(pos, torch.Tensor) and \
@@ -411,9 +418,11 @@ class ToolRig:
                 p, q, x = (xp.broadcast_to(pos, (S + 1, 3)), xp.broadcast_to(quat, (S + 1, 4)),
                            xp.broadcast_to(aux, (S + 1, 1)))
             if t.name in geometry:
-                p = self._push_out_of_boards(t, geometry[t.name], p, q, x)
+                p, finger = self._push_out_of_boards(t, geometry[t.name], p, q, x)
+                if finger is not None:
+                    fingers[t.name] = finger
             poses[t.name] = (p, q, x)
-        col_pos, col_quat, fingers = [], [], {}
+        col_pos, col_quat = [], []
         for c in self.colliders:
             p, q, x = poses[c.tool]
             if c.finger:

@@ -51,7 +51,7 @@ _KEYS = {
     "liftspread": _COMMON_KEYS | {"same_radius", "sphere_radius", "board_sphere_x", "flat_width",
                                   "flat_thickness", "flat_depth", "flat_x", "roller_x_shift", "roller_height"},
     "gather_transport": _COMMON_KEYS | {"scatter_xz_lo", "scatter_xz_hi", "scatter_height", "n_seeds",
-                                        "copies_per_seed", "sigma", "y_noise_scale", "seed_volume", "gathered",
+                                        "copies_per_seed", "copies_per_seed_by_profile", "sigma", "y_noise_scale", "seed_volume", "gathered",
                                         "mound_aspect", "sphere_radius", "board_sphere_x"},
     "cut_rearrange": _COMMON_KEYS | {"dough_length", "dough_height", "dough_depth", "dough_center_xz", "cut_x",
                                      "slide", "target_x", "target_z_offset", "target_min_separation"},
@@ -406,7 +406,8 @@ def _gen_gather_transport(ctx: _Context, rng: np.random.Generator, init_kind: st
     hy = p["scatter_height"]
     lo = (p["scatter_xz_lo"][0], y0 + hy[0], p["scatter_xz_lo"][1])
     hi = (p["scatter_xz_hi"][0], y0 + hy[1], p["scatter_xz_hi"][1])
-    scatter = shapes.sample_scatter(rng, lo, hi, n_seeds=int(p["n_seeds"]), copies_per_seed=int(p["copies_per_seed"]),
+    copies = int(p["copies_per_seed_by_profile"].get(ctx.profile.name, p["copies_per_seed"]))
+    scatter = shapes.sample_scatter(rng, lo, hi, n_seeds=int(p["n_seeds"]), copies_per_seed=copies,
                                     sigma=float(p["sigma"]), y_noise_scale=float(p["y_noise_scale"]),
                                     y_min=y0 + 0.5 * ctx.clearance)
     volume = int(p["n_seeds"]) * float(p["seed_volume"])
