@@ -122,3 +122,12 @@ def test_shapes_counts_and_seeding():
     r = shapes.rigid_transform(b, rotation=(np.cos(0.5), 0.0, np.sin(0.5), 0.0), translation=(0.1, 0, 0))
     assert np.allclose(r.mean(0), b.mean(0) + [0.1, 0, 0])
     assert np.allclose(np.linalg.norm(r - r.mean(0), axis=1), np.linalg.norm(b - b.mean(0), axis=1))
+
+
+def test_gather_scatter_particle_count_per_profile():
+    """GatherTransport's scatter: the original's 40 x 50 = 2000 particles at the paper profile,
+    40 x 20 = 800 at cpu and tiny (gather_transport.yaml, copies_per_seed_by_profile)."""
+    gt = load_task("GatherTransport")
+    counts = {p: make_configuration(gt, "test", 0, profile=p) for p in ("paper", "cpu", "tiny")}
+    assert all(c.stage.startswith("scatter") for c in counts.values())  # test pairs start scattered
+    assert {p: len(c.init_particles) for p, c in counts.items()} == {"paper": 2000, "cpu": 800, "tiny": 800}
