@@ -127,6 +127,8 @@ class PhysicsConfig:
         particle_lower_bound_cells: particles are clamped to y >= this many dx (CutRearrange 1).
         penetration_correction: fraction of its depth (capped at dx) per substep by which dough
             inside a knife is pushed out along the blade normal (ours; 0 = the original's contact).
+        particles_per_cell: (profile name, particles per dx^3) pairs that override the profile's
+            sampling density for this task (CutRearrange at cpu: 4 on its 1.25x finer grid).
     """
 
     gravity: Vec3 = (0.0, -20.0, 0.0)
@@ -140,6 +142,7 @@ class PhysicsConfig:
     quality_multiplier: float = 1.0
     particle_lower_bound_cells: float = 0.0
     penetration_correction: float = 0.02
+    particles_per_cell: tuple[tuple[str, float], ...] = ()
     material: MaterialConfig = field(default_factory=MaterialConfig)
 
     @property
@@ -414,10 +417,13 @@ def resolve(profile: SimProfile, physics: PhysicsConfig) -> Resolution:
     # Snap the origin to the global dx lattice so the same scene gives the same grid.
     origin = tuple(math.floor(v / dx + 1e-9) * dx for v in lo)
     shape = tuple(int(math.ceil((h - o) / dx - 1e-9)) + 1 for o, h in zip(origin, hi))
-    p_vol = dx**3 / profile.particles_per_cell if profile.particle_volume == "physical" else (0.5 * dx) ** 2
+    ppc = dict(physics.particles_per_cell).get(profile.name, profile.particles_per_cell)
+    if not ppc > 0:
+        raise ValueError(f"particles per cell must be positive, got {ppc} for profile {profile.name!r}")
+    p_vol = dx**3 / ppc if profile.particle_volume == "physical" else (0.5 * dx) ** 2
     return Resolution(dx=dx, dt=dt, substeps=substeps, grid_origin=origin,  # type: ignore[arg-type]
                       grid_shape=shape, p_vol=p_vol,  # type: ignore[arg-type]
-                      particle_density=profile.particles_per_cell / dx**3)
+                      particle_density=ppc / dx**3)
 
 
 # --------------------------------------------------------------------------------------------

@@ -131,3 +131,18 @@ def test_gather_scatter_particle_count_per_profile():
     counts = {p: make_configuration(gt, "test", 0, profile=p) for p in ("paper", "cpu", "tiny")}
     assert all(c.stage.startswith("scatter") for c in counts.values())  # test pairs start scattered
     assert {p: len(c.init_particles) for p, c in counts.items()} == {"paper": 2000, "cpu": 800, "tiny": 800}
+
+
+def test_task_particles_per_cell_override():
+    """CutRearrange samples 4 particles per cell at the cpu profile (physics.particles_per_cell),
+    the profile's 6 elsewhere; the particle volume follows, so mass per m^3 is unchanged."""
+    from diffskill_ros.config import resolve
+    cr, ls = load_task("CutRearrange"), load_task("LiftSpread")
+    cpu, paper = PROFILES["cpu"], PROFILES["paper"]
+    r_cr, r_ls = resolve(cpu, cr.physics), resolve(cpu, ls.physics)
+    assert r_cr.particle_density * r_cr.dx ** 3 == pytest.approx(4.0)
+    assert r_ls.particle_density * r_ls.dx ** 3 == pytest.approx(cpu.particles_per_cell)
+    for r in (r_cr, r_ls, resolve(paper, cr.physics)):
+        assert r.p_vol * r.particle_density == pytest.approx(1.0)
+    assert resolve(paper, cr.physics).particle_density * resolve(paper, cr.physics).dx ** 3 == \
+        pytest.approx(paper.particles_per_cell)

@@ -15,6 +15,13 @@ physics:
   scene_hi: [0.88, 0.36, 0.96]    # rearranged pieces (z 0.11-0.89), with the wall band
   quality_multiplier: 1.25
   particle_lower_bound_cells: 1.0
+  # Ours: 4 particles per cell at the cpu profile (6 elsewhere), on this task's 1.25x finer grid
+  # still 1.3x LiftSpread's particles per m^3. Measured on 3 uncut doughs (the knife down and up,
+  # 40 steps, as test_knife_cuts_the_dough_in_two): dough left in the blade's path 0.16-0.69%
+  # (0.55-0.95% at 6), left piece 56.0-56.5% (56.1-58.1%), and the cut dough at 4 within Sinkhorn
+  # 0.0086-0.0101 m of the one at 6, the same as two different samplings at 4 (0.0083-0.0101 m),
+  # against 0.033-0.042 m that the cut moves it. 50-step forward + backward 1.48 -> ~1.0 s.
+  particles_per_cell: [[cpu, 4.0]]
   material: {youngs_modulus: 5000.0, poisson_ratio: 0.15, yield_stress: 150.0}
 tools:
   - name: knife
@@ -56,7 +63,7 @@ loss: {sinkhorn_p: 1, sinkhorn_blur: 0.001, subsample: 500, contact_weight: 0.00
 #    1 cut, 2 one piece moved, 3 both moved (original triples init 3i..3i+2 / target 3i..3i+2).
 generator:
   kind: cut_rearrange
-  version: "1"
+  version: "2"                     # 2: 4 particles per cell at the cpu profile (physics.particles_per_cell)
   clearance: 0.002                 # m between the dough and the floor
   sampling: jittered               # original: uniform
   particles_by_profile: {paper: 5000}
