@@ -51,8 +51,8 @@ _KEYS = {
     "liftspread": _COMMON_KEYS | {"same_radius", "sphere_radius", "board_sphere_x", "flat_width",
                                   "flat_thickness", "flat_depth", "flat_x", "roller_x_shift", "roller_height"},
     "gather_transport": _COMMON_KEYS | {"scatter_xz_lo", "scatter_xz_hi", "scatter_height", "n_seeds",
-                                        "copies_per_seed", "copies_per_seed_by_profile", "sigma", "y_noise_scale", "seed_volume", "gathered",
-                                        "mound_aspect", "sphere_radius", "board_sphere_x"},
+                                        "copies_per_seed", "copies_per_seed_by_profile", "sigma", "y_noise_scale",
+                                        "seed_volume", "gathered", "mound_aspect", "sphere_radius", "board_sphere_x"},
     "cut_rearrange": _COMMON_KEYS | {"dough_length", "dough_height", "dough_depth", "dough_center_xz", "cut_x",
                                      "slide", "target_x", "target_z_offset", "target_min_separation"},
 }
