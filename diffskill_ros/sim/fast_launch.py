@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 from taichi.lang import impl
+from taichi.lang.matrix import MatrixType
 from taichi.types import ndarray_type, primitive_types
 from taichi.types.annotations import template
 
@@ -49,6 +50,7 @@ class FastLaunch:
         self._templates = templates
         self._prepared = False
         self._fast = False
+        self._ret_floats = 0
 
     def __call__(self, *args):
         if not (ENABLED and self._fast):
@@ -70,6 +72,9 @@ class FastLaunch:
         if self._ret is None:
             return None
         impl.get_runtime().sync()
+        if self._ret_floats:
+            # A float vector, read entry by entry: Taichi's Matrix construction costs ~25 us here.
+            return tuple(ctx.get_struct_ret_float((0, i)) for i in range(self._ret_floats))
         return self._primal.construct_kernel_ret(ctx, self._ret, (0,))
 
     def _prepare(self, args: tuple[Any, ...]) -> None:
@@ -113,6 +118,9 @@ class FastLaunch:
             self._prog, self._primal = prog, primal
             self._kinds, self._specs = tuple(kinds), tuple(specs)
             self._ret = None if ret is None else ret[0]
+            # Entries of a float vector return (MPMSolver.advance's diagnostics), else 0.
+            self._ret_floats = (self._ret.n if isinstance(self._ret, MatrixType) and self._ret.ndim == 1
+                                and self._ret.dtype in primitive_types.real_types else 0)
             self._fast = True
         except (AttributeError, TypeError, KeyError):  # another Taichi version: keep the normal path
             self._fast = False
