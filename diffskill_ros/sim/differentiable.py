@@ -35,9 +35,11 @@ class MPMStep(torch.autograd.Function):
         n_owner, solver.n = solver.n, x.shape[0]
         try:
             solver.write_frame(0, _np(x), _np(v), _np(C), _np(F))
-            bad, _ = solver.advance(_np(col_pos), _np(col_quat))
-            if bad:
-                raise SimulationDiverged(f"{bad} particles became non-finite in a differentiable step")
+            bad, vmax = solver.advance(_np(col_pos), _np(col_quat))
+            # The same test as DoughEnv.step: an optimiser must not find actions that replay fails on.
+            if bad or vmax > solver.speed_limit:
+                raise SimulationDiverged(f"a differentiable step diverged: {bad} non-finite particles, max speed "
+                                         f"{vmax:.3g} m/s (limit {solver.speed_limit:.3g})")
             out = solver.read_frame(solver.S)
         finally:
             solver.n = n_owner

@@ -167,7 +167,7 @@ class DoughEnv:
         a = np.clip(a, -1.0, 1.0)
         col_pos, col_quat, new_tools = self.rig.step(self._tools, a)
         s = self.solver
-        limit = self.res.dx / self.res.dt  # one cell per substep: beyond it MPM is unstable
+        limit = s.speed_limit
         # HOME -> substeps -> HOME, the copy back only if healthy: a diverged step changes nothing.
         bad, vmax = s.advance(col_pos, col_quat, src=s.HOME, dst=s.HOME, max_speed=limit)
         if bad or vmax > limit:

@@ -212,6 +212,11 @@ class MPMSolver:
             phases=[fl(getattr(self, k)) for k in ("compute_F_tmp", "svd", "plasticity_stress", "clear_grid",
                                                   "compute_box", "p2g", "grid_op", "g2p")])
 
+    @property
+    def speed_limit(self) -> float:
+        """Fastest healthy particle, m/s: one cell per substep (beyond it MPM is unstable)."""
+        return self._dx / self._dt
+
     # ------------------------------------------------------------------ host I/O
 
     def load(self, x: np.ndarray, v: np.ndarray | None = None, C: np.ndarray | None = None,

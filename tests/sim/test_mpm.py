@@ -217,3 +217,15 @@ def test_knife_cuts_the_dough_in_two():
     left, right = (x[:, 0] < cut_x).sum(), (x[:, 0] > cut_x).sum()
     assert (np.abs(x[:, 0] - cut_x) < 0.01).sum() < 0.01 * len(x), "dough left in the blade's path"
     assert min(left, right) > 0.3 * len(x), (left, right)
+
+
+def test_differentiable_rollout_diverges_where_step_does(env):
+    """A runaway state raises in env.rollout as in env.step (the same speed limit), so the
+    trajectory optimiser backs off instead of keeping actions that their replay rejects."""
+    x = ball((0.65, 0.15, 0.5), 0.04, 200, seed=2)
+    env.reset_particles(x)
+    env.step(np.zeros(env.action_dim))
+    st = env.get_state()
+    env.set_state(dataclasses.replace(st, F=st.F * 40.0))  # a huge stretch: stress explodes
+    with pytest.raises(SimulationDiverged, match="limit"):
+        env.rollout(torch.zeros((5, env.action_dim), dtype=torch.float64))
