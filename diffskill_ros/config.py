@@ -80,7 +80,7 @@ class SimProfile:
 
     name: str = "cpu"
     base_dx: float = 1.0 / 48.0
-    base_dt: float = 1.0 / 7500.0
+    base_dt: float = 1.0 / 5000.0
     particles_per_cell: float = 6.0
     restrict_grid: bool = True
     max_particles: int = 8192
@@ -125,8 +125,10 @@ class PhysicsConfig:
         scene_lo, scene_hi: the box the grid covers when the profile restricts the grid, metres.
         quality_multiplier: refines dx and dt (CutRearrange 1.25).
         particle_lower_bound_cells: particles are clamped to y >= this many dx (CutRearrange 1).
-        penetration_correction: fraction of its depth (capped at dx) per substep by which dough
-            inside a knife is pushed out along the blade normal (ours; 0 = the original's contact).
+        penetration_rate: rate (1/s) at which dough inside a knife is pushed out along the blade
+            normal: that fraction of its depth (capped at dx) per second (ours; 0 = the original's
+            contact). 187.5 is 2% per substep at CutRearrange's former 1.07e-4 s substep (until
+            session 11 it was set per substep, so fewer substeps corrected less).
         particles_per_cell: (profile name, particles per dx^3) pairs that override the profile's
             sampling density for this task (CutRearrange at cpu: 4 on its 1.25x finer grid).
     """
@@ -141,7 +143,7 @@ class PhysicsConfig:
     scene_hi: Vec3 = (1.0, 1.0, 1.0)
     quality_multiplier: float = 1.0
     particle_lower_bound_cells: float = 0.0
-    penetration_correction: float = 0.02
+    penetration_rate: float = 187.5
     particles_per_cell: tuple[tuple[str, float], ...] = ()
     material: MaterialConfig = field(default_factory=MaterialConfig)
 

@@ -4,7 +4,7 @@ Taichi 1.7.4 spends 30-170 us of Python on every kernel launch on this 2-core CP
 the template key of every argument (for a ``data_oriented`` method, ``self`` too), marshals each
 argument through several dispatch layers and looks the kernel up in its compile cache. The
 simulator's own kernels are small: a backward action step launches 2S+1 adjoint kernels
-(S = 15-19 substeps) plus the state and gradient transfers, and that Python overhead was 10-15% of
+(S = 10-19 substeps) plus the state and gradient transfers, and that Python overhead was 10-15% of
 the backward. :class:`FastLaunch` takes the normal path on its first call (which compiles, or
 loads from the offline cache), keeps the compiled kernel, and afterwards fills the launch context
 directly: ~5 us a launch (measured: 63-169 us normal, 5-9 us this way, empty kernel).

@@ -488,12 +488,13 @@ class MPMSolver:
                 vt_norm = vt.norm(1e-20)
                 vt = vt * (ti.max(0.0, vt_norm + mu * vn) / vt_norm)
             # Grid contact lets particles between nodes slip into a fast tool (a knife passing the
-            # dough's floor layer); expel them, a fraction of the depth (<= dx) per substep. Measured
-            # on a CutRearrange cut: 66 particles left inside the blade's path without, 7 with.
+            # dough's floor layer); expel them at penetration_rate x depth (<= dx): a rate, so the
+            # correction per action step does not depend on the substep count. Measured on a
+            # CutRearrange cut: 66 particles left inside the blade's path without, 7 with.
             # (One assignment, no nested branch: Taichi 1.7 autodiff mishandles nested local stores.)
             # Knife only: for pressing tools the original contact already matches (press test).
-            k_push = ti.static(self.physics.penetration_correction if kind == KNIFE else 0.0)
-            push = k_push * ti.min(ti.max(-phi, 0.0), self._dx) / self._dt
+            k_push = ti.static(self.physics.penetration_rate if kind == KNIFE else 0.0)
+            push = k_push * ti.min(ti.max(-phi, 0.0), self._dx)
             out = vc + (1.0 - influence) * vr + influence * vt + push * nrm
         return out
 
@@ -1006,9 +1007,9 @@ class MPMSolver:
                 a = vt0.norm(1e-20)
                 scale = ti.max(0.0, a + mu * vn) / a
                 vt = vt0 * scale
-            k_push = ti.static(self.physics.penetration_correction if kind == KNIFE else 0.0)
+            k_push = ti.static(self.physics.penetration_rate if kind == KNIFE else 0.0)
             depth = ti.max(-phi, 0.0)
-            push = k_push * ti.min(depth, self._dx) / self._dt
+            push = k_push * ti.min(depth, self._dx)
             # out = vc + (1 - influence) vr + influence vt + push nrm, backwards.
             g_vc = g_out
             g_vr = (1.0 - influence) * g_out
@@ -1038,7 +1039,7 @@ class MPMSolver:
                     g_phi -= g_infl * self._softness * influence
             if ti.static(k_push > 0):
                 if depth > 0 and depth < self._dx:
-                    g_phi -= g_push * k_push / self._dt
+                    g_phi -= g_push * k_push
             # nrm = sf R(q1) n_local; vc = (R(q1) R(q0)^T (xw - pos0) + pos1 - xw) / dt;
             # (phi, n_local) = sdf(R(q1)^T (xw - pos1)), with d phi / dp = n_local.
             gq1, g_nl = _rot_vjp(q1, n_local, sf * g_nrm)
