@@ -198,11 +198,14 @@ def test_envs_sharing_a_solver_keep_their_own_dough(task, env):
     assert other.n_particles == 150 and other.particles()[:, 0].mean() < 0.5
 
 
-def test_knife_cuts_the_dough_in_two():
+@pytest.mark.parametrize("dt_factor", [1.0, 0.5])
+def test_knife_cuts_the_dough_in_two(dt_factor):
+    """At the cpu profile's 12 substeps and at twice as many: the knife's penetration correction
+    is a rate, so it clears the blade's path alike (set per substep, 12 substeps left 0.6%)."""
     from diffskill_ros.tasks.generators import make_configuration
     task = load_task("CutRearrange")
     cfg = next(c for c in (make_configuration(task, "train", i) for i in range(30)) if c.stage.startswith("uncut"))
-    env = DoughEnv(task, "cpu")
+    env = DoughEnv(task, dataclasses.replace(PROFILES["cpu"], base_dt=PROFILES["cpu"].base_dt * dt_factor))
     env.reset(cfg)
     knife = env.tool_states()["knife"]
     cut_x = 0.5 + 0.3 * env.res.dx  # off the node plane, so no face-normal tie at the blade's centre
@@ -215,7 +218,7 @@ def test_knife_cuts_the_dough_in_two():
             env.step(a)
     x = env.particles()
     left, right = (x[:, 0] < cut_x).sum(), (x[:, 0] > cut_x).sum()
-    assert (np.abs(x[:, 0] - cut_x) < 0.01).sum() < 0.01 * len(x), "dough left in the blade's path"
+    assert (np.abs(x[:, 0] - cut_x) < 0.01).sum() < 0.005 * len(x), "dough left in the blade's path"
     assert min(left, right) > 0.3 * len(x), (left, right)
 
 
