@@ -62,6 +62,37 @@ def colliders_of(task: TaskConfig) -> list[Collider]:
             for t in task.tools for c in collider_parts(t)]
 
 
+# ------------------------------------------------------------------------------ array backends
+# A numpy env.step makes a few dozen array-API calls; array_namespace, numpy's broadcast_to and
+# stack each cost several times the arithmetic they wrap (~5 us of Python apiece, measured), so
+# the two backends used here take shortcuts with the same results.
+
+_NUMPY = array_namespace(np.zeros(1))
+_TORCH = array_namespace(torch.zeros(1))
+
+
+def _namespace(*arrays):
+    """``array_namespace`` of numpy arrays or torch tensors; anything else, or a mix, goes through
+    it (a mix raises TypeError)."""
+    if all(type(a) is np.ndarray for a in arrays):
+        return _NUMPY
+    if all(isinstance(a, torch.Tensor) for a in arrays):
+        return _TORCH
+    return array_namespace(*arrays)
+
+
+def _broadcast(xp, a, shape: tuple):
+    """``xp.broadcast_to(a, shape)``; for numpy a broadcasting add (a copy, not a view)."""
+    return a + np.zeros(shape, a.dtype) if xp is _NUMPY else xp.broadcast_to(a, shape)
+
+
+def _stack_rows(xp, arrays: list):
+    """``xp.stack(arrays, axis=-2)``; for numpy one concatenate of expanded views."""
+    if xp is _NUMPY:
+        return np.concatenate([a[..., None, :] for a in arrays], axis=-2)
+    return xp.stack(arrays, axis=-2)
+
+
 # ------------------------------------------------------------------------------ quaternions
 # Every function takes numpy arrays or torch tensors (the array API, via array_api_compat): the
 # differentiable rollout runs them on torch tensors, ``DoughEnv.step`` on numpy arrays, where the
@@ -122,7 +153,7 @@ def _bilinear_matrix(name: str, xp, dtype):
 def _bilinear(name: str, a, b):
     """A bilinear product of the last axes as one outer product and one matmul: two array calls
     instead of a dozen slices and a stack (numpy's own ``cross`` costs ~20 us at these sizes)."""
-    xp = array_namespace(a, b)
+    xp = _namespace(a, b)
     outer = a[..., :, None] * b[..., None, :]  # (..., n, m), leading axes broadcast
     return xp.reshape(outer, tuple(outer.shape[:-2]) + (-1,)) @ _bilinear_matrix(name, xp, a.dtype)
 
@@ -139,7 +170,7 @@ def quat_mul(a, b):
 
 def quat_from_rotvec(w):
     """Quaternion (..., 4) of rotation vectors w (..., 3) (axis * angle, radians); smooth at 0."""
-    xp = array_namespace(w)
+    xp = _namespace(w)
     theta2 = xp.sum(w * w, axis=-1, keepdims=True)
     theta = xp.sqrt(theta2 + 1e-24)
     half = 0.5 * theta
@@ -153,7 +184,7 @@ def _axis_quat(angle, axis: int):
     """Quaternions (..., 4) of rotations by angle (..., 1) rad about the coordinate axis whose
     quaternion component is ``axis`` (1 = x, 2 = y, 3 = z): (cos a/2, sin a/2 e). Fewer array
     calls than quat_from_rotvec, and smooth at 0."""
-    xp = array_namespace(angle)
+    xp = _namespace(angle)
     half = 0.5 * angle
     zero = xp.zeros_like(half)
     parts = [xp.cos(half), zero, zero, zero]
@@ -170,14 +201,14 @@ def quat_rotate(q, v):
 
 def quat_to_matrix(q):
     """Rotation matrices (..., 3, 3) of unit quaternions (..., 4)."""
-    xp = array_namespace(q)
+    xp = _namespace(q)
     r = _bilinear("rotation", q, q)
     return xp.reshape(r, tuple(r.shape[:-1]) + (3, 3))
 
 
 def quat_rotate_inv(q, v):
     """Rotate vectors v by the conjugate of q."""
-    xp = array_namespace(q, v)
+    xp = _namespace(q, v)
     return quat_rotate(xp.concat([q[..., :1], -q[..., 1:]], axis=-1), v)
 
 
@@ -206,15 +237,15 @@ def tool_substep_poses(tool: ToolSpec, pos, quat, aux, action, substeps: int) ->
     Returns:
         pos (S+1, 3), quat (S+1, 4), aux (S+1, 1).
     """
-    xp = array_namespace(pos, quat, aux, action)
+    xp = _namespace(pos, quat, aux, action)
     frac, scale, lo, hi, up, ez = _constants(tool, xp, pos.dtype, substeps)
-    q0 = xp.broadcast_to(quat, (substeps + 1, 4))
+    q0 = _broadcast(xp, quat, (substeps + 1, 4))
     if isinstance(action, np.ndarray) and not action.any():
         # A resting tool (most tools, most steps: skills move one tool), without gradients:
         # exactly what the formulas below give for a = 0, in a fifth of the time.
-        p = xp.broadcast_to(xp.minimum(xp.maximum(pos, lo), hi), (substeps + 1, 3))
+        p = _broadcast(xp, xp.minimum(xp.maximum(pos, lo), hi), (substeps + 1, 3))
         x = xp.clip(aux, tool.gap[1], tool.gap[2]) if tool.motion == "gripper" else aux
-        return p, q0, xp.broadcast_to(x, (substeps + 1, 1))
+        return p, q0, _broadcast(xp, x, (substeps + 1, 1))
     a = action * scale  # per-step displacement, world units
     if tool.motion in ("rigid", "gripper"):
         p = xp.minimum(xp.maximum(pos + frac * a[:3], lo), hi)
@@ -226,7 +257,7 @@ def tool_substep_poses(tool: ToolSpec, pos, quat, aux, action, substeps: int) ->
         if tool.motion == "gripper":
             x = xp.clip(aux - frac * a[6], tool.gap[1], tool.gap[2])
         else:
-            x = xp.broadcast_to(aux, (substeps + 1, 1))
+            x = _broadcast(xp, aux, (substeps + 1, 1))
         return p, q, x
     if tool.motion == "rolling":
         spin, yaw, dy, slide = a[0], a[1], a[2], a[3]
@@ -245,11 +276,11 @@ def tool_substep_poses(tool: ToolSpec, pos, quat, aux, action, substeps: int) ->
 
 def finger_poses(pos, quat, gap) -> tuple:
     """Centres (..., 2, 3) of the two gripper fingers at -+gap/2 along the local z axis."""
-    xp = array_namespace(pos, quat, gap)
+    xp = _namespace(pos, quat, gap)
     ez = quat_rotate(quat, xp.asarray(UNIT_Z, dtype=pos.dtype))
     a = pos - 0.5 * gap * ez
     b = pos + 0.5 * gap * ez
-    return xp.stack([a, b], axis=-2), xp.stack([quat, quat], axis=-2)
+    return _stack_rows(xp, [a, b]), _stack_rows(xp, [quat, quat])
 
 
 def box_sample_points(half: tuple[float, ...], n: int = 5) -> np.ndarray:
@@ -266,7 +297,7 @@ def box_penetration_shift(world_pts, box_pos, box_half):
     The box is axis-aligned (the cutting board). The deepest point inside is moved to the box
     surface along the face normal of least penetration; if no point is inside the shift is 0.
     """
-    xp = array_namespace(world_pts, box_pos, box_half)
+    xp = _namespace(world_pts, box_pos, box_half)
     rel = world_pts - box_pos
     q = xp.abs(rel) - box_half  # (S, P, 3); a point is inside iff all three are < 0
     depth_pp = xp.max(q, axis=-1)  # (S, P), negative inside
@@ -335,7 +366,7 @@ class ToolRig:
         Returns (p, fingers): a gripper's finger poses (centres (S+1, 2, 3), quats (S+1, 2, 4)),
         computed here anyway, when no board needed a shift (p unchanged); else None.
         """
-        xp = array_namespace(p, q, x)
+        xp = _namespace(p, q, x)
         pts, boards, reach = geometry
         world = None  # (S+1, P, 3) samples in the world frame, once needed
         # Every sample lies within `reach` of its box's centre: the tool's pose, or each finger's.
@@ -363,8 +394,8 @@ class ToolRig:
         if t.actuated:
             pn, qn, xn = tool_substep_poses(t, pn, qn, xn, np.zeros(t.action.dim), self.S)
         else:
-            pn, qn, xn = (np.broadcast_to(pn, (self.S + 1, 3)), np.broadcast_to(qn, (self.S + 1, 4)),
-                          np.broadcast_to(xn, (self.S + 1, 1)))
+            pn, qn, xn = (_broadcast(_NUMPY, pn, (self.S + 1, 3)), _broadcast(_NUMPY, qn, (self.S + 1, 4)),
+                          _broadcast(_NUMPY, xn, (self.S + 1, 1)))
         geometry = self._geometry(np, np.float64)
         if t.name in geometry:
             pn = self._push_out_of_boards(t, geometry[t.name], pn, qn, xn)[0]
@@ -402,7 +433,7 @@ class ToolRig:
             the input's array type.
         """
         S = self.S
-        xp = array_namespace(action)
+        xp = _namespace(action)
         geometry = self._geometry(xp, action.dtype)
         poses: dict[str, ToolTensors] = {}
         fingers: dict[str, tuple] = {}  # gripper finger poses, from the push-out when it made them
@@ -415,8 +446,8 @@ class ToolRig:
             if t.actuated:
                 p, q, x = tool_substep_poses(t, pos, quat, aux, action[self.slices[t.name]], S)
             else:
-                p, q, x = (xp.broadcast_to(pos, (S + 1, 3)), xp.broadcast_to(quat, (S + 1, 4)),
-                           xp.broadcast_to(aux, (S + 1, 1)))
+                p, q, x = (_broadcast(xp, pos, (S + 1, 3)), _broadcast(xp, quat, (S + 1, 4)),
+                           _broadcast(xp, aux, (S + 1, 1)))
             if t.name in geometry:
                 p, finger = self._push_out_of_boards(t, geometry[t.name], p, q, x)
                 if finger is not None:
@@ -436,4 +467,4 @@ class ToolRig:
                 col_pos.append(p)
                 col_quat.append(q)
         new_states = {name: (p[-1], q[-1], x[-1]) for name, (p, q, x) in poses.items()}
-        return xp.stack(col_pos, axis=1), xp.stack(col_quat, axis=1), new_states
+        return _stack_rows(xp, col_pos), _stack_rows(xp, col_quat), new_states
