@@ -148,7 +148,7 @@ def run_episode(cfg, index: int, timeout: float = 600.0, domain: int | None = No
                 return v
             stack.check()
             ex.spin_once(timeout_sec=0.02)
-        raise RuntimeError(f"timed out waiting for {what} (logs in {logdir})")
+        raise RuntimeError(f"timed out waiting for {what() if callable(what) else what} (logs in {logdir})")
 
     def call(name, limit=timeout):
         client = node.create_client(Trigger, name)
@@ -171,7 +171,12 @@ def run_episode(cfg, index: int, timeout: float = 600.0, domain: int | None = No
         for s in ("planner/plan", "policy/start", "sim/step"):
             spin_until(node.create_client(Trigger, s).service_is_ready, f"service {s}")
         spin_until(lambda: node.count_subscribers("camera/camera/color/image_raw") >= 3, "camera subscribers")
-        ex.spin_once(timeout_sec=0.2)
+        # Take every message already on its way (sim_node publishes an observation when it starts;
+        # spin_once runs one callback, so a single call could leave part of that observation to
+        # arrive after the clear, and the end-of-episode message counts would never match).
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.02)
         for k in got:
             got[k].clear()
         r = call("sim/reset")
@@ -197,7 +202,9 @@ def run_episode(cfg, index: int, timeout: float = 600.0, domain: int | None = No
         t_end = time.monotonic() + 0.5  # the last step's observation was sent before its step response
         while time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.02)
-        spin_until(lambda: len(got["color"]) == len(got["depth"]) == len(got["points"]), "the last observation", 30.0)
+        spin_until(lambda: len(got["color"]) == len(got["depth"]) == len(got["points"]),
+                   lambda: "the last observation (color, depth and point messages: "
+                   f"{len(got['color'])}, {len(got['depth'])}, {len(got['points'])})", 30.0)
         n = min(len(got["color"]), len(got["depth"]), len(got["points"]))
         # Frame kinds from the stamps: a tool reset republishes the same stamp. Skill labels count
         # the resets (the settling steps after reset i are labelled i + 1, in process i).
