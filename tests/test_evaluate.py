@@ -88,6 +88,14 @@ def test_baselines_and_ablations_run(tiny_models, tmp_path, method):
     assert "Ablations" in (tmp_path / "table.md").read_text() or method == "bc"
 
 
+def test_oracle_sequence_is_the_task_order_with_the_last_skill_repeated():
+    from diffskill_ros.evaluation.episode import oracle_sequence
+    from diffskill_ros.tasks import load_task
+    assert oracle_sequence(load_task("LiftSpread"), ("rolling_pin", "spatula"), 2) == (1, 0)
+    # one cut, then a move per piece (it cycled to knife, gripper, knife before session 11)
+    assert oracle_sequence(load_task("CutRearrange"), ("knife", "gripper"), 3) == (0, 1, 1)
+
+
 def test_episodes_resume_and_ranges_merge(tiny_models, tmp_path):
     """A run keeps each finished episode; a later run with the same settings reuses it, not a changed one."""
     quiet = dict(figure=False, video=False)

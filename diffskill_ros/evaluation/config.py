@@ -24,7 +24,8 @@ METHOD_NOTES = {
     "single_tool_b": "DiffSkill planning restricted to the sequence (b, ..., b), b = second tool",
     "no_discrete_planning": "no sequence search: a random tool sequence (seeded), subgoals optimised for it",
     "direct_execution_random": "no subgoals: a random tool sequence, each skill toward the final goal",
-    "direct_execution_oracle": "no subgoals: the task's skill order (YAML), each skill toward the final goal",
+    "direct_execution_oracle": "no subgoals: the task's skill order (YAML; the last skill repeated for further stages), "
+                               "each skill toward the final goal",
 }
 
 

@@ -78,6 +78,14 @@ def plan_summary(plan, names: tuple[str, ...]) -> dict[str, Any]:
     return plan.summary(names)
 
 
+def oracle_sequence(task, names: tuple[str, ...], H: int) -> tuple[int, ...]:
+    """direct_execution_oracle's tool sequence: one stage per skill in the task YAML's order, the
+    last skill repeated for the stages after it (CutRearrange: knife, gripper, gripper, one cut
+    and then a move per piece). Indices into ``names``."""
+    order = [s.name for s in task.skills if s.name in names]
+    return tuple(names.index(order[min(i, len(order) - 1)]) for i in range(H))
+
+
 class EpisodeRunner:
     """Runs episodes of one method in process (one env, one set of models).
 
@@ -108,8 +116,7 @@ class EpisodeRunner:
         if m == "single_tool_b":
             return (min(1, K - 1),) * self.H
         if m == "direct_execution_oracle":
-            order = [s.name for s in self.task.skills if s.name in self.names]
-            return tuple(self.names.index(order[i % len(order)]) for i in range(self.H))
+            return oracle_sequence(self.task, self.names, self.H)
         rng = np.random.default_rng([self.cfg.seed, index, 7])
         return tuple(int(k) for k in rng.integers(0, K, self.H))
 
