@@ -150,6 +150,12 @@ def run_episode(cfg, index: int, timeout: float = 600.0, domain: int | None = No
             ex.spin_once(timeout_sec=0.02)
         raise RuntimeError(f"timed out waiting for {what() if callable(what) else what} (logs in {logdir})")
 
+    def drain(seconds):
+        """Run every callback that arrives within ``seconds`` (spin_once runs one at a time)."""
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.02)
+
     def call(name, limit=timeout):
         client = node.create_client(Trigger, name)
         spin_until(client.service_is_ready, f"service {name}", limit)
@@ -171,12 +177,9 @@ def run_episode(cfg, index: int, timeout: float = 600.0, domain: int | None = No
         for s in ("planner/plan", "policy/start", "sim/step"):
             spin_until(node.create_client(Trigger, s).service_is_ready, f"service {s}")
         spin_until(lambda: node.count_subscribers("camera/camera/color/image_raw") >= 3, "camera subscribers")
-        # Take every message already on its way (sim_node publishes an observation when it starts;
-        # spin_once runs one callback, so a single call could leave part of that observation to
-        # arrive after the clear, and the end-of-episode message counts would never match).
-        t_end = time.monotonic() + 0.5
-        while time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.02)
+        # Take every message already on its way: sim_node publishes an observation when it starts,
+        # and part of it arriving after the clear would leave the message counts unequal for good.
+        drain(0.5)
         for k in got:
             got[k].clear()
         r = call("sim/reset")
@@ -199,9 +202,7 @@ def run_episode(cfg, index: int, timeout: float = 600.0, domain: int | None = No
         state = {kv.key: kv.value for kv in st.values}
         if state["state"] != "finished":
             raise RuntimeError(f"policy_node stopped: {st.message} (logs in {logdir})")
-        t_end = time.monotonic() + 0.5  # the last step's observation was sent before its step response
-        while time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.02)
+        drain(0.5)  # the last step's observation was sent before its step response
         spin_until(lambda: len(got["color"]) == len(got["depth"]) == len(got["points"]),
                    lambda: "the last observation (color, depth and point messages: "
                    f"{len(got['color'])}, {len(got['depth'])}, {len(got['points'])})", 30.0)
