@@ -286,6 +286,26 @@ class SkillSpec:
 
 
 @dataclass(frozen=True)
+class ContactTerm:
+    """One tool's own tool-to-dough term, ``weight * max(d, 0)^power`` (d in metres).
+
+    Args:
+        tool: tool name.
+        weight: the term's weight (the original CutRearrange knife: 1).
+        power: exponent of the clamped distance (the original CutRearrange knife: 1, unsquared).
+    """
+
+    tool: str
+    weight: float
+    power: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not (self.weight >= 0 and self.power > 0):
+            raise ValueError(f"contact term of {self.tool!r}: need weight >= 0 and power > 0, "
+                             f"got {self.weight}, {self.power}")
+
+
+@dataclass(frozen=True)
 class LossConfig:
     """Shape and contact losses (reference section 3).
 
@@ -296,6 +316,8 @@ class LossConfig:
         subsample: number of particles in the loss and metric (original 500).
         contact_weight: weight of the tool-to-dough term (original 1e-3 squared distance).
         velocity_weight: weight of ||mean v(T)||^2 (0.02 LiftSpread/CutRearrange, 0 GatherMove).
+        contact_terms: tools whose contact term has its own weight and power (the original's
+            CutRearrange knife: unsquared, weight 1); every other tool: ``contact_weight``, squared.
     """
 
     sinkhorn_p: int = 1
@@ -304,6 +326,14 @@ class LossConfig:
     subsample: int = 500
     contact_weight: float = 1e-3
     velocity_weight: float = 0.02
+    contact_terms: tuple[ContactTerm, ...] = ()
+
+    def contact_term(self, tool: str) -> tuple[float, float]:
+        """(weight, power) of ``tool``'s contact term."""
+        for term in self.contact_terms:
+            if term.tool == tool:
+                return term.weight, term.power
+        return self.contact_weight, 2.0
 
 
 @dataclass(frozen=True)
@@ -342,6 +372,9 @@ class TaskConfig:
             for n in skill.tools + skill.contact:
                 if n not in names:
                     raise ValueError(f"task {self.name}: skill {skill.name} names unknown tool {n!r}")
+        for term in self.loss.contact_terms:
+            if term.tool not in names:
+                raise ValueError(f"task {self.name}: loss.contact_terms names unknown tool {term.tool!r}")
         for t in self.tools:
             for n in t.collides_with:
                 if n not in names:

@@ -81,6 +81,28 @@ def test_contact_loss_touching_away_and_gradient():
     assert contact_loss(d.detach(), [0.0], 1e-3).item() == 0.0
 
 
+def test_per_tool_contact_terms():
+    """A tool in LossConfig.contact_terms gets its own weight and power; the others keep the default."""
+    from diffskill_ros.config import ContactTerm
+    from diffskill_ros.losses import contact_weights
+    import dataclasses
+    loss = LossConfig(contact_weight=1e-3, contact_terms=(ContactTerm("knife", 1.0, 1.0),))
+    assert loss.contact_term("knife") == (1.0, 1.0) and loss.contact_term("gripper") == (1e-3, 2.0)
+    task = load_task("CutRearrange")
+    w, p = contact_weights(loss, task.actuated_tools)   # knife, gripper
+    d = torch.tensor([0.05, 0.03], requires_grad=True)
+    c = contact_loss(d, torch.ones(2), w, p)
+    assert c.item() == pytest.approx(1.0 * 0.05 + 1e-3 * 0.03**2, rel=1e-6)
+    c.backward()
+    assert d.grad.tolist() == pytest.approx([1.0, 2e-3 * 0.03], rel=1e-6)   # unsquared: constant pull
+    inside = contact_loss(torch.tensor([-0.01, -0.02]), torch.ones(2), w, p)
+    assert inside.item() == 0.0
+    with pytest.raises(ValueError, match="unknown tool"):
+        dataclasses.replace(task, loss=dataclasses.replace(task.loss, contact_terms=(ContactTerm("pin", 1.0, 1.0),)))
+    with pytest.raises(ValueError, match="power"):
+        ContactTerm("knife", 1.0, 0.0)
+
+
 def test_gripper_contact_needs_both_fingers():
     task = load_task("CutRearrange")
     grip = task.tool("gripper")

@@ -50,10 +50,18 @@ skills:
   - {name: gripper, tools: [gripper], contact: [gripper]}
   - {name: all, tools: [knife, gripper], contact: [knife, gripper]}
 camera: {center: [0.52, 0.3, 0.6], phi: -1.3, theta: 0.0, radius: 0.53, fov_deg: 60.0}
-# Original contact terms differ per tool here (knife: unsquared min distance, weight 1; gripper:
-# squared distance from a point 0.015 inside each finger plate, clamped at 5e-5). Ours: the uniform
-# squared term of the other tasks, weight 1e-3 (losses/contact.py also offers power=1 for the knife).
-loss: {sinkhorn_p: 1, sinkhorn_blur: 0.001, subsample: 500, contact_weight: 0.001, velocity_weight: 0.02}
+# Original contact terms differ per tool here. Knife: unsquared min distance, weight 1 (ours too).
+# Gripper: squared distance from a point 0.015 inside each finger plate, clamped at 5e-5; ours: the
+# squared term of the other tasks, weight 1e-3. Measured (fast preset, 11 uncut -> cut train
+# configurations): with the squared 1e-3 knife term the knife stayed above the dough in 6 of 11
+# demos (NI ~0.001; mean 0.147), the pull of the unsquared one is 1 per metre at any height.
+loss:
+  sinkhorn_p: 1
+  sinkhorn_blur: 0.001
+  subsample: 500
+  contact_weight: 0.001
+  velocity_weight: 0.02
+  contact_terms: [{tool: knife, weight: 1.0, power: 1.0}]
 # Seeded (initial state, goal) generator (diffskill_ros/tasks/generators.py). Every key is
 # required; unknown keys are rejected. Differences from the original cutrearrange_generator.py:
 #  - the dough box rests `clearance` above our floor (original: centred at y 0.0669 with height

@@ -8,7 +8,8 @@ The contact term pulls each masked tool towards the dough (the paper's lambda te
 particles. For the gripper ``d_k`` is the sum over its two fingers of ``max(min_p phi_f(p), 0)``,
 so the term is zero only when *both* fingers touch the dough (our reading of the original's
 "sum of the two fingers' SDFs"). ``power`` is 2 in the original's non-cut tasks (weight 1e-3);
-its CutRearrange knife term was unsquared (power 1, weight 1).
+its CutRearrange knife term was unsquared (power 1, weight 1): ``LossConfig.contact_terms``
+gives a tool its own weight and power.
 
 Collider kinds and sizes follow ``sim/sdf.py`` (BOX (hx, hy, hz), CAPSULE (half_length, radius)
 along local z, KNIFE (hx, hy, hz, edge_half_angle) with the wedge edge at local y = -hy);
@@ -21,7 +22,7 @@ from typing import Mapping, NamedTuple, Sequence
 
 import torch
 
-from diffskill_ros.config import TaskConfig, ToolSpec
+from diffskill_ros.config import LossConfig, TaskConfig, ToolSpec
 
 from diffskill_ros.sim.geometry import BOX, CAPSULE, KNIFE, collider_parts  # noqa: F401 - BOX.. re-exported
 _EPS = 1e-20
@@ -137,20 +138,30 @@ def min_sdf_per_tool(x: torch.Tensor, tools: Sequence[ToolSpec], poses: Mapping[
     return torch.stack(cols, -1)
 
 
-def contact_loss(sdf_min_per_tool: torch.Tensor, mask, weight: float, power: float = 2.0) -> torch.Tensor:
-    """weight * sum_k mask_k * max(d_k, 0)^power.
+def contact_loss(sdf_min_per_tool: torch.Tensor, mask, weight, power=2.0) -> torch.Tensor:
+    """sum_k weight_k * mask_k * max(d_k, 0)^power_k.
 
     Args:
         sdf_min_per_tool: (..., K) distances d_k, metres (:func:`min_sdf_per_tool`).
         mask: (K,) 0/1 (or real) weights per tool (:func:`contact_mask`).
-        weight: overall weight (LossConfig.contact_weight, 1e-3).
-        power: 2 (original non-cut tasks) or 1 (original CutRearrange knife).
+        weight: a float or (K,) per-tool weights (LossConfig.contact_weight, 1e-3;
+            :func:`contact_weights` for the per-tool ones).
+        power: a float or (K,): 2 (original non-cut tasks) or 1 (original CutRearrange knife).
 
     Returns:
         (...) loss.
     """
-    m = torch.as_tensor(mask, dtype=sdf_min_per_tool.dtype, device=sdf_min_per_tool.device)
-    return weight * (m * sdf_min_per_tool.clamp_min(0.0) ** power).sum(-1)
+    d = sdf_min_per_tool
+    m = torch.as_tensor(mask, dtype=d.dtype, device=d.device)
+    w = torch.as_tensor(weight, dtype=d.dtype, device=d.device)
+    p = torch.as_tensor(power, dtype=d.dtype, device=d.device)
+    return (w * m * d.clamp_min(0.0) ** p).sum(-1)
+
+
+def contact_weights(loss: LossConfig, tools: Sequence[ToolSpec]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K,) weights and (K,) powers of the tools' contact terms (``LossConfig.contact_term``)."""
+    wp = [loss.contact_term(t.name) for t in tools]
+    return torch.tensor([w for w, _ in wp]), torch.tensor([p for _, p in wp])
 
 
 def contact_mask(task: TaskConfig, skill: str, tools: Sequence[ToolSpec] | None = None) -> torch.Tensor:

@@ -31,7 +31,8 @@ Reward: the negative of the trajectory optimiser's per-step cost (reference sect
 p 1, blur 1e-3) on a subsample of particles and goal points fixed at reset
 (:class:`~diffskill_ros.losses.ShapeMetric`, ``task.loss.subsample`` = 500 points unless
 ``subsample`` says otherwise), d_k the tool-to-dough distance of tool k (metres), m_k the skill's
-contact mask and w_c = ``task.loss.contact_weight`` (1e-3). The optimiser's terminal velocity term
+contact mask and w_c = ``task.loss.contact_weight`` (1e-3; a tool in ``task.loss.contact_terms``
+has its own weight and power). The optimiser's terminal velocity term
 is not part of the per-step cost and is left out.
 
 Info (reset and step): ``distance`` (S, m), ``contact`` (m^2-weighted term), ``d0`` (S at reset),
@@ -68,7 +69,7 @@ from gymnasium import spaces
 
 from diffskill_ros.config import TaskConfig
 from diffskill_ros.data.normalize import Normalization
-from diffskill_ros.losses import ShapeMetric, TorchPose, contact_loss, min_sdf_per_tool
+from diffskill_ros.losses import ShapeMetric, TorchPose, contact_loss, contact_weights, min_sdf_per_tool
 from diffskill_ros.tasks import TASK_NAMES, load_task
 from diffskill_ros.tasks.generators import make_configuration, split_size
 
@@ -187,6 +188,7 @@ class DiffSkillEnv(gym.Env):
         self.use_contact = bool(contact) and self.loss.contact_weight > 0 and bool(self.contact_tools)
         self._act_tools = self.task.actuated_tools
         self._contact_mask = torch.tensor([1.0 if t.name in self.contact_tools else 0.0 for t in self._act_tools])
+        self._contact_wp = contact_weights(self.loss, self._act_tools)   # per-tool (weights, powers)
 
         self.dough = DoughEnv(self.task, profile)
         cam = self.dough.camera
@@ -263,7 +265,7 @@ class DiffSkillEnv(gym.Env):
                                    if t.motion == "gripper" else None) for t in self._act_tools}
         with torch.no_grad():
             d = min_sdf_per_tool(torch.from_numpy(x), self._act_tools, poses)
-            return float(contact_loss(d, self._contact_mask, self.loss.contact_weight, power=2.0))
+            return float(contact_loss(d, self._contact_mask, *self._contact_wp))
 
     def _cost(self) -> tuple[float, float, float]:
         """(distance S (m), contact term, normalized improvement) of the current state."""

@@ -8,7 +8,7 @@
   ((B, n, 3) vs (n, 3)); with ``step_stride`` s only every s-th step (and always the last) is
   evaluated and the sum is rescaled by T / B.
 - Contact term: ``losses.contact_loss`` of the skill's contact tools (LossConfig.contact_weight,
-  squared), the minimum SDF over *all* particles at every step (cheap: one batched SDF call).
+  squared, or a tool's own ``LossConfig.contact_terms`` weight and power), the minimum SDF over *all* particles at every step (cheap: one batched SDF call).
 - Velocity term: LossConfig.velocity_weight times the squared norm of the mean particle velocity
   at the last step.
 """
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from diffskill_ros.config import TaskConfig
-from diffskill_ros.losses import TorchPose, contact_loss, loss_kwargs, min_sdf_per_tool, sinkhorn_distance
+from diffskill_ros.losses import TorchPose, contact_loss, contact_weights, loss_kwargs, min_sdf_per_tool, sinkhorn_distance
 from diffskill_ros.losses.sinkhorn import subsample_indices
 
 
@@ -60,6 +60,7 @@ class SkillObjective:
         self.subsample, self.step_stride, self.dtype = int(subsample), int(step_stride), dtype
         self.contact_specs = [task.tool(n) for n in contact_tools]
         self._sk = loss_kwargs(self.cfg)
+        self._contact_wp = contact_weights(self.cfg, self.contact_specs)   # (K,) weights, (K,) powers
 
     def draw(self, n_particles: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """Fresh subsample indices (particles, goal) for one iteration."""
@@ -97,7 +98,7 @@ class SkillObjective:
                     gap = torch.stack([tool_traj[t][spec.name][2][0] for t in range(1, T + 1)]).to(x_all.dtype)
                 poses[spec.name] = TorchPose(pos, quat, gap)
             d = min_sdf_per_tool(x_all, self.contact_specs, poses)           # (T, K)
-            c = contact_loss(d, torch.ones(len(self.contact_specs)), self.cfg.contact_weight).sum()
+            c = contact_loss(d, torch.ones(len(self.contact_specs)), *self._contact_wp).sum()
             total = total + c
             contact_v = float(c.detach())
         vel = self.cfg.velocity_weight * (v_last.mean(0) ** 2).sum()
