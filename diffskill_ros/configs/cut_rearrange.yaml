@@ -52,9 +52,10 @@ skills:
 camera: {center: [0.52, 0.3, 0.6], phi: -1.3, theta: 0.0, radius: 0.53, fov_deg: 60.0}
 # Original contact terms differ per tool here. Knife: unsquared min distance, weight 1 (ours too).
 # Gripper: squared distance from a point 0.015 inside each finger plate, clamped at 5e-5; ours: the
-# squared term of the other tasks, weight 1e-3. Measured (fast preset, 11 uncut -> cut train
-# configurations): with the squared 1e-3 knife term the knife stayed above the dough in 6 of 11
-# demos (NI ~0.001; mean 0.147), the pull of the unsquared one is 1 per metre at any height.
+# squared term of the other tasks, weight 1e-3. Measured (fast preset, the 11 uncut -> cut
+# configurations of train 0-29): with the squared 1e-3 knife term the knife stayed above the
+# dough in 6 of 11 demos (NI 0.001; mean 0.147, 3 of 11 above 0.1); with the unsquared one, whose
+# pull does not fade near the dough, NI 0.179-0.709, mean 0.483, all 11 above 0.1.
 loss:
   sinkhorn_p: 1
   sinkhorn_blur: 0.001
