@@ -363,16 +363,25 @@ class MPMSolver:
     @ti.func
     def _plasticity_stress_at(self, s, p):
         sig = self.sig[s, p]
-        eps = ti.log(ti.max(sig, self._min_sig))
-        eps_hat = eps - (eps[0] + eps[1] + eps[2]) / 3.0
-        nrm = eps_hat.norm(1e-20)
-        # Branch-free return mapping (autodiff-friendly): shrink the deviator by max(dgamma, 0).
-        dgamma = nrm - self._yield / (2.0 * self._mu)
+        sig_c = ti.max(sig, self._min_sig)
         # Elastic particles keep sig (clamped), exp(log(m)) = m: no exp for them. The adjoint
         # (_pointwise_grad_at) recomputes the general formula, equal to rounding.
-        sig_new = ti.max(sig, self._min_sig)
-        if dgamma > 0:
-            sig_new = ti.exp(eps - (dgamma / nrm) * eps_hat)
+        sig_new = sig_c
+        # Most particles are elastic most substeps, and that needs no log: with m = min(sig_c),
+        # |eps_hat|^2 = 1/3 sum_{i<j} log(c_i / c_j)^2 <= 1/3 sum_{i<j} (c_i - c_j)^2 / m^2, so
+        # below the yield radius r = tau_Y / (2 mu) when sum (c_i - c_j)^2 <= 3 r^2 m^2. The bound
+        # is 1-3% above |eps_hat| near r, far more than rounding: the result is bitwise the same.
+        d01, d02, d12 = sig_c[0] - sig_c[1], sig_c[0] - sig_c[2], sig_c[1] - sig_c[2]
+        m = ti.min(sig_c[0], sig_c[1], sig_c[2])
+        r = self._yield / (2.0 * self._mu)
+        if d01 * d01 + d02 * d02 + d12 * d12 > (3.0 * r * r) * (m * m):
+            eps = ti.log(sig_c)
+            eps_hat = eps - (eps[0] + eps[1] + eps[2]) / 3.0
+            nrm = eps_hat.norm(1e-20)
+            # Return mapping: shrink the deviator by max(dgamma, 0).
+            dgamma = nrm - r
+            if dgamma > 0:
+                sig_new = ti.exp(eps - (dgamma / nrm) * eps_hat)
         U = self.U[s, p]
         V = self.V[s, p]
         US = _scale_columns(U, sig_new)
