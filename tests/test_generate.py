@@ -191,6 +191,21 @@ def test_skill_iterations_override_per_skill_and_enter_the_hash(tmp_path, capsys
     assert "SKILL=N" in capsys.readouterr().err
 
 
+def test_skill_hash_leaves_out_other_tools_contact_terms():
+    """A tool's own contact term enters the hash of its skill's demos only; tasks without
+    contact_terms hash as before the field existed."""
+    from diffskill_ros.generate.jobs import _hashed_task, config_hash
+    from diffskill_ros.tasks import load_task
+    cr = load_task("CutRearrange")
+    assert [t.tool for t in cr.loss.contact_terms] == ["knife"]
+    assert "contact_terms" not in _hashed_task(cr, "gripper")["loss"]
+    assert _hashed_task(cr, "knife")["loss"]["contact_terms"] == [{"tool": "knife", "weight": 1.0, "power": 1.0}]
+    assert "contact_terms" not in _hashed_task(load_task("LiftSpread"))["loss"]
+    full = config_hash("CutRearrange", "cpu", "fast", None)
+    assert config_hash("CutRearrange", "cpu", "fast", None, skill="knife") == full
+    assert config_hash("CutRearrange", "cpu", "fast", None, skill="gripper") != full
+
+
 def test_reuse_copies_demos_of_the_same_jobs_and_recomputes_the_rest(tmp_path):
     """--reuse: demos with the job's settings are copied byte for byte; other settings, a corrupt
     source file, or another skill's iterations changing leave exactly the affected jobs to compute."""
@@ -218,5 +233,6 @@ def test_reuse_copies_demos_of_the_same_jobs_and_recomputes_the_rest(tmp_path):
     from diffskill_ros.generate import plan_jobs
     j = plan_jobs("Lift", 1, ["rolling_pin"], "x", "tiny", "fast", 1, horizon=H, skill_iterations={"rolling_pin": 2})[0]
     assert job_settings_hash(j) == Manifest.load(tmp_path / "e").config_hash  # 2 iterations, every skill
+    assert pin.meta.extra["skill_config_hash"] == job_settings_hash(j)  # each demo records its own
     with pytest.raises(FileNotFoundError, match="not a dataset"):
         gen(tmp_path / "f", 1, skills=["spatula"], reuse=[tmp_path / "nothing"])

@@ -78,23 +78,47 @@ def trajopt_config(task, job: Job):
     return preset(job.preset, task, **kw)
 
 
+def _hashed_task(task, skill: str | None = None) -> dict:
+    """``to_dict(task)`` as the config hash sees it.
+
+    ``loss.contact_terms`` keeps only the tools in ``skill``'s contact term when a skill is given
+    (another tool's term cannot change that skill's demos), and the key is left out when empty, so
+    datasets made before the field existed keep their hash.
+    """
+    d = to_dict(task)
+    terms = d["loss"].pop("contact_terms", [])
+    if skill is not None:
+        contact = set(task.skill(skill).contact)
+        terms = [t for t in terms if t["tool"] in contact]
+    if terms:
+        d["loss"]["contact_terms"] = terms
+    return d
+
+
 def config_hash(task_name: str, profile: str, preset: str, iterations: int | None, horizon: int | None = None,
-                skill_iterations=None) -> str:
+                skill_iterations=None, skill: str | None = None) -> str:
     """SHA-256 (16 hex) of the task config, the profile, the horizon and the optimiser settings (seed excluded).
 
     ``skill_iterations`` (skill -> iterations) enters the hash only when non-empty, so datasets
-    made without it keep their hash (and stay resumable).
+    made without it keep their hash (and stay resumable). ``skill``: the hash of the settings
+    that one skill's demos depend on (:func:`_hashed_task`); None = the whole dataset's.
     """
     from diffskill_ros.config import PROFILES
     from diffskill_ros.tasks import load_task
     from diffskill_ros.trajopt.config import preset as make_preset
     task = load_task(task_name)
     cfg = make_preset(preset, task, **({} if iterations is None else {"iterations": int(iterations)}))
-    d = {"task": to_dict(task), "profile": to_dict(PROFILES[profile]), "horizon": horizon or task.horizon,
+    d = {"task": _hashed_task(task, skill), "profile": to_dict(PROFILES[profile]), "horizon": horizon or task.horizon,
          "trajopt": {k: v for k, v in asdict(cfg).items() if k not in ("seed", "progress", "torch_threads")}}
     if skill_iterations:
         d["skill_iterations"] = {k: int(v) for k, v in sorted(dict(skill_iterations).items())}
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def job_settings_hash(job: Job) -> str:
+    """The config hash of a dataset made with this job's settings for every skill, counting only
+    the contact terms of its own skill (``config_hash(skill=...)``); recorded in every demo."""
+    return config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill)
 
 
 def get_env(task_name: str, profile: str):
@@ -167,6 +191,7 @@ def make_demo(job: Job, chash: str):
                "best_iteration": int(res.best_iteration), "restart": res.restart,
                "initial_loss": float(res.initial_loss), "optimizer_ni": float(res.normalized_improvement),
                "stage": conf.stage, "configuration_generator": conf.generator_version,
+               "skill_config_hash": job_settings_hash(job),
                "settle_steps": cfg.settle_steps, "reset_steps": int(rm.n_steps),
                "reset_converged": bool(rm.converged), "reset_frame_steps": rm.frame_steps.tolist(),
                "timings": {**{k: round(v, 3) for k, v in res.timings.items()}, "optimize_s": round(t_opt, 3),

@@ -8,10 +8,12 @@ demos, and copying them saves their whole optimisation (~70 s each on LiftSpread
 
 A file is taken only when its source manifest lists it with a matching SHA-256, it reads back
 valid, its metadata names the same (task, split, index, seed, skill, profile, generator
-version, horizon), and it was made with the job's settings: its recorded config hash is either
-the destination dataset's hash or the hash a dataset made with the job's settings for every skill
-would have (:func:`job_settings_hash`). Anything else is recomputed. Copies are atomic and
-byte-identical (the file keeps its original metadata, wall times included).
+version, horizon), and it was made with the job's settings: its recorded config hash (the
+source dataset's) or its recorded skill-level hash (``extra['skill_config_hash']``, since session
+12) is either the destination dataset's hash or :func:`job_settings_hash`, the hash of the
+settings this skill's demos depend on. Those leave out other tools' contact terms, so a demo of
+the gripper survives a change of the knife's term. Anything else is recomputed. Copies are
+atomic and byte-identical (the file keeps its original metadata, wall times included).
 """
 
 from __future__ import annotations
@@ -20,12 +22,9 @@ import os
 from pathlib import Path
 from typing import Callable, Sequence
 
-from diffskill_ros.generate.jobs import GENERATOR_VERSION, Job, config_hash
+from diffskill_ros.generate.jobs import GENERATOR_VERSION, Job, job_settings_hash  # noqa: F401 - re-exported
 
 
-def job_settings_hash(job: Job) -> str:
-    """The config hash of a dataset made with this job's settings for every skill."""
-    return config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon)
 
 
 def find_reusable(job: Job, dataset_hash: str, manifests: Sequence[tuple[Path, object]],
@@ -60,7 +59,7 @@ def find_reusable(job: Job, dataset_hash: str, manifests: Sequence[tuple[Path, o
             if log:
                 log(f"reuse: {d / job.filename} refused: it is another job's demo")
             continue
-        if mt.config_hash not in want_hashes:
+        if mt.config_hash not in want_hashes and mt.extra.get("skill_config_hash") not in want_hashes:
             if log:
                 log(f"reuse: {d / job.filename} refused: made with other settings (config hash {mt.config_hash})")
             continue
