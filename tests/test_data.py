@@ -161,3 +161,28 @@ def test_particles_are_optional_and_round_trip(tmp_path):
     with pytest.raises(ValueError, match="non-finite"):
         write_trajectory(tmp_path / "bad.npz", bad)
     assert not (tmp_path / "bad.npz").exists()
+
+
+def test_dataset_keeps_one_skill_per_initial_stage(tmp_path):
+    """skill_by_stage: from a listed initial stage only that skill's demos are kept (the original's
+    CutRearrange rule); other stages keep every demo; typos are errors, not silent no-ops."""
+    import dataclasses
+    from diffskill_ros.data.trajectory import trajectory_filename, write_trajectory
+    m = Manifest.open(tmp_path, task="Synthetic", generator_version="synthetic-1", sim_profile="synthetic",
+                      config_hash="synthetic")
+    stages = ["uncut->cut", "cut->one_moved", "uncut->cut", "one_moved->both_moved"]
+    for i, stage in enumerate(stages):
+        for tool in TOOLS:
+            tr = make_synthetic_trajectory(TOOLS, tool, i, 3, seed=0, image_size=16)
+            tr = dataclasses.replace(tr, meta=dataclasses.replace(tr.meta, extra={"stage": stage}))
+            name = trajectory_filename("train", i, tool)
+            m.add(name, write_trajectory(tmp_path / name, tr), (tmp_path / name).stat().st_size, tr.meta, tr.horizon)
+    m.save(tmp_path)
+    assert DemoDataset.load(tmp_path).n_traj == 8
+    ds = DemoDataset.load(tmp_path, skill_by_stage={"uncut": TOOLS[0], "cut": TOOLS[1]})
+    kept = sorted((mt.config_index, mt.skill) for mt in ds.metas)
+    assert kept == [(0, TOOLS[0]), (1, TOOLS[1]), (2, TOOLS[0]), (3, TOOLS[0]), (3, TOOLS[1])]
+    with pytest.raises(ValueError, match="no demo starts at"):
+        DemoDataset.load(tmp_path, skill_by_stage={"uncutt": TOOLS[0]})
+    with pytest.raises(ValueError, match="names skills"):
+        DemoDataset.load(tmp_path, skill_by_stage={"uncut": "knife"})

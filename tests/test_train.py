@@ -163,6 +163,12 @@ def test_cli_parser():
     cfg = config_from_args(build_parser().parse_args(
         ["--data", "d", "--out", "o", "--stage", "vae", "--epochs", "3", "--bc-epochs", "1", "--head-hidden", "1024,1024"]))
     assert (cfg.stage, cfg.vae_epochs, cfg.skill_epochs, cfg.bc_epochs, cfg.head_hidden) == ("vae", 3, 3, 1, (1024, 1024))
+    assert cfg.skill_by_stage == ()
+    cfg = config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--skill-by-stage", "uncut=knife",
+                                                      "cut=gripper"]))
+    assert cfg.skill_by_stage == (("uncut", "knife"), ("cut", "gripper"))
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--data", "d", "--out", "o", "--skill-by-stage", "uncut"])
 
 
 def test_bench_train_smoke():

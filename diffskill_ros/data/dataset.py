@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
@@ -132,7 +133,8 @@ class DemoDataset:
 
     @classmethod
     def load(cls, directory: str | os.PathLike, val_fraction: float = 0.1, split_seed: int = 42,
-             max_trajectories: int | None = None) -> "DemoDataset":
+             max_trajectories: int | None = None, skill_by_stage: Mapping[str, str] | None = None
+             ) -> "DemoDataset":
         """Load every trajectory the manifest lists (each checked against its SHA-256).
 
         Args:
@@ -140,6 +142,9 @@ class DemoDataset:
             val_fraction: held-out fraction of trajectories (per tool).
             split_seed: seed of the split.
             max_trajectories: load only the first n files (sorted by name), for quick runs.
+            skill_by_stage: initial stage -> the only skill whose demos from that stage are kept
+                (``TrainConfig.skill_by_stage``; the stage is the demo's ``extra['stage']``,
+                'init->goal'). Unknown stages or skills are an error: a typo would keep everything.
 
         Raises:
             FileNotFoundError: no manifest (run the generator, or its reconcile step).
@@ -154,6 +159,8 @@ class DemoDataset:
         if not names:
             raise ValueError(f"{d}: the manifest lists no trajectories")
         trajs = [read_trajectory(d / n, expected_sha256=manifest.trajectories[n].sha256) for n in names]
+        if skill_by_stage:
+            names, trajs = _keep_by_stage(d, names, trajs, dict(skill_by_stage))
         first = trajs[0].meta
         for n, tr in zip(names, trajs):
             m = tr.meta
@@ -185,3 +192,20 @@ class DemoDataset:
             particles=[tr.particles for tr in trajs], goal_particles=[tr.goal_particles for tr in trajs])
         ds.train_idx, ds.val_idx = split_by_trajectory(tool_id, val_fraction, split_seed)
         return ds
+
+
+def _keep_by_stage(d: Path, names: list[str], trajs: list, skill_by_stage: dict[str, str]) -> tuple[list, list]:
+    """The (names, trajectories) that ``skill_by_stage`` keeps (see :meth:`DemoDataset.load`)."""
+    init = [str(tr.meta.extra.get("stage", "")).split("->")[0] for tr in trajs]
+    unknown = set(skill_by_stage) - set(init)
+    if unknown:
+        raise ValueError(f"{d}: skill_by_stage names stages {sorted(unknown)} that no demo starts at; "
+                         f"demos start at {sorted(set(init))}")
+    skills = {tr.meta.skill for tr in trajs}
+    if set(skill_by_stage.values()) - skills:
+        raise ValueError(f"{d}: skill_by_stage names skills {sorted(set(skill_by_stage.values()) - skills)}; "
+                         f"the demos are of {sorted(skills)}")
+    keep = [i for i, (st, tr) in enumerate(zip(init, trajs)) if skill_by_stage.get(st, tr.meta.skill) == tr.meta.skill]
+    if not keep:
+        raise ValueError(f"{d}: skill_by_stage keeps no trajectory")
+    return [names[i] for i in keep], [trajs[i] for i in keep]

@@ -50,10 +50,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reward-bank-pairs", type=int, default=d.reward_bank_pairs,
                    help=f"relabelled reward pairs computed once per run (default {d.reward_bank_pairs})")
     p.add_argument("--max-trajectories", type=int, default=None, help="use only the first n files")
+    p.add_argument("--skill-by-stage", nargs="+", default=None, metavar="STAGE=SKILL", type=_stage_skill,
+                   help="use a demo whose configuration starts at STAGE only if it is of SKILL, e.g. "
+                        "'uncut=knife cut=gripper one_moved=gripper' (the original's CutRearrange demos: "
+                        "the knife iff the dough is uncut); default: every demo")
     p.add_argument("--threads", type=int, default=d.num_threads, help=f"torch CPU threads (default {d.num_threads})")
     p.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard events")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
+
+
+def _stage_skill(text: str) -> tuple[str, str]:
+    """'STAGE=SKILL' -> (stage, skill)."""
+    stage, sep, skill = text.partition("=")
+    if not (sep and stage and skill):
+        raise argparse.ArgumentTypeError(f"expected STAGE=SKILL, got {text!r}")
+    return stage, skill
 
 
 def config_from_args(a: argparse.Namespace) -> TrainConfig:
@@ -69,7 +81,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         bc_epochs=ep(a.bc_epochs, d.bc_epochs), vae_batch_size=a.vae_batch_size, batch_size=a.batch_size, lr=a.lr,
         n_buffer_neg=a.n_buffer_neg, n_random_neg=a.n_random_neg, head_hidden=a.head_hidden,
         policy_strides=a.policy_strides, goal_recon_p=a.goal_recon_p,
-        reward_relabel_p=a.reward_relabel_p, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories, num_threads=a.threads,
+        reward_relabel_p=a.reward_relabel_p, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories,
+        skill_by_stage=tuple(a.skill_by_stage or ()), num_threads=a.threads,
         tensorboard=not a.no_tensorboard, progress=not a.no_progress)
 
 

@@ -45,6 +45,10 @@ class TrainConfig:
         head_hidden: feasibility / reward MLP sizes (reference 3 x 1024).
         policy_strides: strides of the policy's four 3 x 3 convs (reference 2, 1, 1, 1).
         max_trajectories: use only the first n files of the dataset (quick runs).
+        skill_by_stage: (initial stage, skill) pairs: a demo whose configuration starts at that
+            stage is used only if it is of that skill (the original's CutRearrange rule: knife
+            iff the dough is uncut; its generator made only those demos). Demos of other stages
+            are all used; () uses every demo.
         num_threads: torch CPU threads.
         tensorboard: also write TensorBoard events when the package is installed.
         progress: show tqdm progress bars.
@@ -77,6 +81,7 @@ class TrainConfig:
     head_hidden: tuple[int, ...] = (256, 256, 256)
     policy_strides: tuple[int, ...] = (2, 2, 2, 1)
     max_trajectories: int | None = None
+    skill_by_stage: tuple[tuple[str, str], ...] = ()
     num_threads: int = 1
     tensorboard: bool = True
     progress: bool = True

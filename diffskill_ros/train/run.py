@@ -72,7 +72,8 @@ def train_run(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Trai
     seed_everything(cfg.seed, cfg.num_threads)
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
-    ds = DemoDataset.load(data_dir, cfg.val_fraction, cfg.split_seed, cfg.max_trajectories)
+    ds = DemoDataset.load(data_dir, cfg.val_fraction, cfg.split_seed, cfg.max_trajectories,
+                          skill_by_stage=dict(cfg.skill_by_stage))
     data = PreparedData.from_dataset(ds)
     mcfg = model_config_for(ds, cfg)
     stages = cfg.stages()
