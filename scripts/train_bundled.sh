@@ -12,7 +12,9 @@
 # VAE_THREADS (torch threads of the VAE stage, default THREADS), REWARD_RELABEL_P (share of reward
 # samples with relabelled goals, default 0.5; 0 = the reference's), SKILL_ITERS (e.g.
 # "rolling_pin=80": per-skill trajectory-optimiser iterations, default none), REUSE (dataset
-# directories whose demos of the same jobs and settings are copied instead of recomputed).
+# directories whose demos of the same jobs and settings are copied instead of recomputed),
+# SKILL_BY_STAGE (train on one skill's demos per initial stage; default for CutRearrange the
+# original's rule "uncut=knife cut=gripper one_moved=gripper", none for the other tasks).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -55,12 +57,19 @@ PY
   # Synthetic demos hold no particles, so no relabelled reward goals for them.
   relabel=$REWARD_RELABEL_P
   [ "${SYNTHETIC:-0}" = "1" ] && relabel=0
+  # CutRearrange: the knife's demos from the uncut dough, the gripper's from the cut ones (the
+  # original generated only those; the gripper squeezing uncut dough taught the planner to skip the cut)
+  by_stage=${SKILL_BY_STAGE-}
+  [ -z "${SKILL_BY_STAGE+x}" ] && [ "$task" = "CutRearrange" ] && [ "${SYNTHETIC:-0}" != "1" ] && \
+    by_stage="uncut=knife cut=gripper one_moved=gripper"
+  STAGE_ARGS=()
+  [ -n "$by_stage" ] && read -r -a ITEMS <<< "$by_stage" && STAGE_ARGS=(--skill-by-stage "${ITEMS[@]}")
   python -m diffskill_ros.train --data "$data" --out "$run" --stage vae --threads "$VAE_THREADS" \
-    --no-progress --no-tensorboard "${EPOCH_ARGS[@]}"
+    --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
   python -m diffskill_ros.train --data "$data" --out "$run" --stage skills --threads "$THREADS" \
-    --reward-relabel-p "$relabel" --no-progress --no-tensorboard "${EPOCH_ARGS[@]}"
+    --reward-relabel-p "$relabel" --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
   python -m diffskill_ros.train --data "$data" --out "$run" --stage bc --threads "$THREADS" \
-    --no-progress --no-tensorboard "${EPOCH_ARGS[@]}"
+    --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
   # 3. the bundled copy: weights + checkpoint.json (+ metrics for provenance)
   mkdir -p "models/$task"
   cp "$run"/checkpoint.json "$run"/vae.safetensors "$run"/skills.safetensors "$run"/bc.safetensors \
