@@ -25,8 +25,6 @@ from typing import Callable, Sequence
 from diffskill_ros.generate.jobs import GENERATOR_VERSION, Job, job_settings_hash  # noqa: F401 - re-exported
 
 
-
-
 def find_reusable(job: Job, dataset_hash: str, manifests: Sequence[tuple[Path, object]],
                   log: Callable[[str], None] | None = None) -> tuple | None:
     """The first source file that is this job's demo, as (path, SHA-256, metadata, horizon), or None.

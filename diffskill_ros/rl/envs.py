@@ -35,7 +35,7 @@ contact mask and w_c = ``task.loss.contact_weight`` (1e-3; a tool in ``task.loss
 has its own weight and power). The optimiser's terminal velocity term
 is not part of the per-step cost and is left out.
 
-Info (reset and step): ``distance`` (S, m), ``contact`` (m^2-weighted term), ``d0`` (S at reset),
+Info (reset and step): ``distance`` (S, m), ``contact`` (the weighted contact term), ``d0`` (S at reset),
 ``normalized_improvement`` ((d0 - S) / d0 on the same subsample), ``is_success``
 (``normalized_improvement >= task.success_threshold``), ``diverged``, ``step``, ``split``,
 ``config_index``, ``stage``.
