@@ -285,6 +285,10 @@ class SkillSpec:
     contact: tuple[str, ...] = ()
 
 
+#: Exponent of the clamped tool-to-dough distance in the original's contact term (non-cut tasks).
+DEFAULT_CONTACT_POWER = 2.0
+
+
 @dataclass(frozen=True)
 class ContactTerm:
     """One tool's own tool-to-dough term, ``weight * max(d, 0)^power`` (d in metres).
@@ -297,7 +301,7 @@ class ContactTerm:
 
     tool: str
     weight: float
-    power: float = 2.0
+    power: float = DEFAULT_CONTACT_POWER
 
     def __post_init__(self) -> None:
         if not (self.weight >= 0 and self.power > 0):
@@ -333,7 +337,7 @@ class LossConfig:
         for term in self.contact_terms:
             if term.tool == tool:
                 return term.weight, term.power
-        return self.contact_weight, 2.0
+        return self.contact_weight, DEFAULT_CONTACT_POWER
 
 
 @dataclass(frozen=True)

@@ -196,7 +196,8 @@ class DemoDataset:
 
 def _keep_by_stage(d: Path, names: list[str], trajs: list, skill_by_stage: dict[str, str]) -> tuple[list, list]:
     """The (names, trajectories) that ``skill_by_stage`` keeps (see :meth:`DemoDataset.load`)."""
-    init = [str(tr.meta.extra.get("stage", "")).split("->")[0] for tr in trajs]
+    from diffskill_ros.tasks.generators import initial_stage  # the stage string's one owner
+    init = [initial_stage(str(tr.meta.extra.get("stage", ""))) for tr in trajs]
     unknown = set(skill_by_stage) - set(init)
     if unknown:
         raise ValueError(f"{d}: skill_by_stage names stages {sorted(unknown)} that no demo starts at; "

@@ -22,7 +22,7 @@ from typing import Mapping, NamedTuple, Sequence
 
 import torch
 
-from diffskill_ros.config import LossConfig, TaskConfig, ToolSpec
+from diffskill_ros.config import DEFAULT_CONTACT_POWER, LossConfig, TaskConfig, ToolSpec
 
 from diffskill_ros.sim.geometry import BOX, CAPSULE, KNIFE, collider_parts  # noqa: F401 - BOX.. re-exported
 _EPS = 1e-20
@@ -138,7 +138,7 @@ def min_sdf_per_tool(x: torch.Tensor, tools: Sequence[ToolSpec], poses: Mapping[
     return torch.stack(cols, -1)
 
 
-def contact_loss(sdf_min_per_tool: torch.Tensor, mask, weight, power=2.0) -> torch.Tensor:
+def contact_loss(sdf_min_per_tool: torch.Tensor, mask, weight, power=DEFAULT_CONTACT_POWER) -> torch.Tensor:
     """sum_k weight_k * mask_k * max(d_k, 0)^power_k.
 
     Args:

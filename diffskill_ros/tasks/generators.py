@@ -64,6 +64,15 @@ _KINDS = {
 _CR_STAGES = ("uncut", "cut", "one_moved", "both_moved")
 
 
+#: Separator of a configuration's ``stage``: ``'<init kind>-><goal kind>'``.
+STAGE_SEP = "->"
+
+
+def initial_stage(stage: str) -> str:
+    """The init kind of a ``stage`` string (``'uncut->cut'`` -> ``'uncut'``)."""
+    return stage.split(STAGE_SEP)[0]
+
+
 @dataclass(frozen=True, eq=False)
 class Configuration:
     """One (initial state, goal) pair.
@@ -155,7 +164,7 @@ def make_configuration(task: TaskConfig, split: str, index: int, seed: int = 0,
                 a.setflags(write=False)
             return Configuration(
                 task=task.name, split=split, index=int(index), seed=int(seed), init_particles=init,
-                goal_particles=goal, tool_overrides=overrides, stage=f"{init_kind}->{goal_kind}",
+                goal_particles=goal, tool_overrides=overrides, stage=f"{init_kind}{STAGE_SEP}{goal_kind}",
                 num_stages=draw.num_stages, generator_version=f"{p['kind']}-{p['version']}", params=draw.params)
     raise RuntimeError(f"{task.name} {split}[{index}]: no valid configuration in {MAX_ATTEMPTS} draws; "
                        f"last problems: {problems}")

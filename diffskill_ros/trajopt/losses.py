@@ -8,7 +8,8 @@
   ((B, n, 3) vs (n, 3)); with ``step_stride`` s only every s-th step (and always the last) is
   evaluated and the sum is rescaled by T / B.
 - Contact term: ``losses.contact_loss`` of the skill's contact tools (LossConfig.contact_weight,
-  squared, or a tool's own ``LossConfig.contact_terms`` weight and power), the minimum SDF over *all* particles at every step (cheap: one batched SDF call).
+  squared, or a tool's own ``LossConfig.contact_terms`` weight and power), the minimum SDF over
+  *all* particles at every step (cheap: one batched SDF call).
 - Velocity term: LossConfig.velocity_weight times the squared norm of the mean particle velocity
   at the last step.
 """
