@@ -5,8 +5,9 @@ Each capability has one benchmark that prints its figures (and one JSON line wit
 - ``sim``: forward ms per action step, ns per particle-substep forward (env.step, and the MPM
   kernel alone) and backward, render ms per frame, forward+backward seconds of a 50-step horizon,
   peak memory, kernel compile times (cold in a fresh cache, and cached), per task at the CPU profile.
-  Rollout times are the best of ``--repeats`` runs; ``cpu_reference_ms`` (a fixed pure-Python
-  loop) puts figures from different machines on one scale.
+  Forward and rollout times are the best of ``--repeats`` runs (a shared machine varies by tens of
+  percent from one minute to the next); ``cpu_reference_ms`` (a fixed pure-Python loop) puts
+  figures from different machines on one scale.
 - ``render``, ``trajopt``, ``train``, ``gym``, ``ros``, ``planner``, ``policy``: delegate to the
   owning package's bench function (each reports its own figures).
 """
@@ -80,7 +81,8 @@ def cpu_reference_ms(repeats: int = 5) -> float:
 
 def bench_sim(task_name: str = "LiftSpread", profile: str = "cpu", steps: int = 20, horizon: int = 50,
               compile_times: bool = True, repeats: int = 3) -> dict[str, Any]:
-    """Simulator figures for one task (see module docstring); rollout times are the best of ``repeats``."""
+    """Simulator figures for one task (see module docstring); forward (env.step and kernel, ``steps``
+    action steps each) and rollout times are the best of ``repeats`` runs."""
     import taichi as ti
     import torch
 
@@ -95,24 +97,28 @@ def bench_sim(task_name: str = "LiftSpread", profile: str = "cpu", steps: int = 
     rng = np.random.default_rng(0)
     actions = rng.uniform(-0.3, 0.3, size=(horizon, env.action_dim))
     env.step(actions[0])  # compile / warm up
-    ti.sync()
-    t = time.perf_counter()
-    for a in actions[1:steps + 1]:
-        env.step(a)
-    ti.sync()
-    fwd_step = (time.perf_counter() - t) / steps
-    n, S = env.n_particles, env.res.substeps
-    # The MPM substeps alone (the fused kernel from frame 0 with fixed collider poses; the rest
-    # of env.step is tool kinematics, the frame copies and the health check).
+    start = env.get_state()
+    # The MPM substeps alone: the fused kernel from frame 0 with fixed collider poses; the rest
+    # of env.step is tool kinematics, the frame copies and the health check.
     solver = env.solver
     poses = env.rig.step(env._tools, np.zeros(env.action_dim))[:2]
     solver.advance(*poses)
-    ti.sync()
-    t = time.perf_counter()
-    for _ in range(steps):
-        solver.advance(*poses)
-    ti.sync()
-    kernel_step = (time.perf_counter() - t) / steps
+    fwd_runs, kernel_runs = [], []
+    for _ in range(repeats):  # the same `steps` actions from the same state each time
+        env.set_state(start)
+        ti.sync()
+        t = time.perf_counter()
+        for a in actions[1:steps + 1]:
+            env.step(a)
+        ti.sync()
+        fwd_runs.append((time.perf_counter() - t) / steps)
+        t = time.perf_counter()
+        for _ in range(steps):
+            solver.advance(*poses)
+        ti.sync()
+        kernel_runs.append((time.perf_counter() - t) / steps)
+    fwd_step, kernel_step = min(fwd_runs), min(kernel_runs)
+    n, S = env.n_particles, env.res.substeps
 
     env.render()
     t = time.perf_counter()
@@ -201,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", default="LiftSpread", help="task name, or 'all' (sim, trajopt)")
     ap.add_argument("--profile", default="cpu", help="simulation profile (sim)")
     ap.add_argument("--no-compile", action="store_true", help="skip the cold/cached compile measurement (sim)")
-    ap.add_argument("--repeats", type=int, default=3, help="50-step rollouts timed, the best reported (sim)")
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each timing (20 env.steps, 50-step rollouts), the best reported (sim)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (planner, policy; default 1)")
     ap.add_argument("--models", default=None, help="trained models directory (planner, policy; default untrained "
                                                      "heads of the task's layout: timing does not depend on weights)")

@@ -22,6 +22,7 @@ the tool (box targets only, like the original).
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -143,6 +144,7 @@ def _rotation() -> np.ndarray:
 
 
 _BILINEAR = {"cross": _levi_civita(), "quat_mul": _hamilton(), "rotation": _rotation()}
+_ROTATION_EZ = np.ascontiguousarray(_BILINEAR["rotation"][:, 2::3])  # (16, 3): R_02, R_12, R_22
 
 
 @functools.lru_cache(maxsize=16)
@@ -239,6 +241,8 @@ def tool_substep_poses(tool: ToolSpec, pos, quat, aux, action, substeps: int) ->
     """
     xp = _namespace(pos, quat, aux, action)
     frac, scale, lo, hi, up, ez = _constants(tool, xp, pos.dtype, substeps)
+    if xp is _NUMPY and action.any():
+        return _moving_poses_numpy(tool, pos, quat, aux, action * scale, frac, lo, hi)
     q0 = _broadcast(xp, quat, (substeps + 1, 4))
     if isinstance(action, np.ndarray) and not action.any():
         # A resting tool (most tools, most steps: skills move one tool), without gradients:
@@ -274,10 +278,70 @@ def tool_substep_poses(tool: ToolSpec, pos, quat, aux, action, substeps: int) ->
     raise ValueError(f"tool {tool.name} with motion {tool.motion!r} takes no action")
 
 
+def _qmul(a, b) -> tuple:
+    """Hamilton product of two quaternions given as 4 Python floats each (w, x, y, z)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+def _moving_poses_numpy(tool: ToolSpec, pos, quat, aux, a, frac, lo, hi) -> tuple:
+    """:func:`tool_substep_poses` of a moving tool on float64 numpy arrays, a = action * scale.
+
+    The same poses to rounding (``test_numpy_and_torch_rigs_agree``), in about a third of the
+    time: env.step's kinematics are ~50 numpy calls on 3- and 4-vectors, each costing microseconds
+    of Python for nanoseconds of arithmetic. Here the per-step algebra is on Python floats, and the
+    rotation along the substeps is closed form: a rotation vector f * w (fixed axis n = w / |w|)
+    is the quaternion cos(f |w| / 2) + sin(f |w| / 2) n, so q_i = cos(h_i) q_0 + sin(h_i) (n (x) q_0),
+    and the rolling pin's yaw (x) q_0 (x) spin is four such terms.
+    """
+    q0 = tuple(quat.tolist())
+    f = frac[:, 0]  # (S+1,) fraction of the step done at each substep
+    if tool.motion in ("rigid", "gripper"):
+        p = np.minimum(np.maximum(pos + frac * a[:3], lo), hi)
+        wx, wy, wz = a[3:6].tolist() if a.shape[0] >= 6 else (0.0, 0.0, 0.0)
+        theta = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if theta > 0.0:
+            n = (0.0, wx / theta, wy / theta, wz / theta)
+            nq = _qmul(q0, n) if tool.motion == "gripper" else _qmul(n, q0)  # local vs world axes
+            h = (0.5 * theta) * f
+            q = np.cos(h)[:, None] * quat + np.sin(h)[:, None] * np.array(nq)
+        else:
+            q = quat + np.zeros((f.shape[0], 4))
+        if tool.motion == "gripper":
+            x = np.clip(aux - frac * a[6], tool.gap[1], tool.gap[2])
+        else:
+            x = aux + np.zeros((f.shape[0], 1))
+        return p, q, x
+    if tool.motion == "rolling":
+        spin, yaw, dy, slide = a[:4].tolist()
+        w, qx, qy, qz = q0
+        # axis = R(q0) e_z; d = axis x up = (-axis_z, 0, axis_x), normalised.
+        ax_x, ax_z = 2.0 * (qx * qz + w * qy), 1.0 - 2.0 * (qx * qx + qy * qy)
+        norm = math.sqrt(ax_z * ax_z + ax_x * ax_x + 1e-24)
+        roll = spin * tool.size[1] + slide
+        p = np.minimum(np.maximum(pos + frac * np.array((-roll * ax_z / norm, dy, roll * ax_x / norm)), lo), hi)
+        # yaw(alpha_i) about world y (x) q0 (x) spin(beta_i) about local z, expanded:
+        # (c_a + s_a j) q0 (c_b + s_b k) = c_a c_b q0 + c_a s_b q0 k + s_a c_b j q0 + s_a s_b j q0 k.
+        q0k, jq0 = _qmul(q0, (0.0, 0.0, 0.0, 1.0)), _qmul((0.0, 0.0, 1.0, 0.0), q0)
+        jq0k = _qmul(jq0, (0.0, 0.0, 0.0, 1.0))
+        alpha, beta = (-0.5 * yaw) * f, (0.5 * spin) * f
+        ca, sa, cb, sb = np.cos(alpha), np.sin(alpha), np.cos(beta), np.sin(beta)
+        coef = np.stack((ca * cb, ca * sb, sa * cb, sa * sb), axis=1)  # (S+1, 4)
+        q = coef @ np.array((q0, q0k, jq0, jq0k))
+        return p, q, aux + frac * spin
+    raise ValueError(f"tool {tool.name} with motion {tool.motion!r} takes no action")
+
+
 def finger_poses(pos, quat, gap) -> tuple:
     """Centres (..., 2, 3) of the two gripper fingers at -+gap/2 along the local z axis."""
     xp = _namespace(pos, quat, gap)
-    ez = quat_rotate(quat, xp.asarray(UNIT_Z, dtype=pos.dtype))
+    if xp is _NUMPY:  # R(q) e_z as the third column of the rotation's quadratic form: 3 calls, not ~10
+        outer = quat[..., :, None] * quat[..., None, :]
+        ez = outer.reshape(outer.shape[:-2] + (16,)) @ _ROTATION_EZ
+    else:
+        ez = quat_rotate(quat, xp.asarray(UNIT_Z, dtype=pos.dtype))
     a = pos - 0.5 * gap * ez
     b = pos + 0.5 * gap * ez
     return _stack_rows(xp, [a, b]), _stack_rows(xp, [quat, quat])
