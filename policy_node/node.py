@@ -53,6 +53,11 @@ class PolicyNodeConfig:
         control_rate: commands per second, Hz (also sets the twist = action * scale * rate).
         stale_timeout: realtime: stop all tools when the newest observation is older, s (wall).
         lockstep_timeout: lockstep: give up when a step's observation takes longer, s.
+        service_timeout: realtime: call ``/sim/reset_tools`` again when its answer takes longer, s
+            (wall). Fast DDS can lose a service answer (a client whose response reader is not
+            yet matched), and a real arm's reset can hang: without this the node would wait forever.
+        service_retries: realtime: repeated reset calls before the execution stops with an ERROR
+            (a tool reset is idempotent; lockstep's /sim/step is not, so it is never repeated).
         auto_execute: execute every new plan without /policy/start.
         autostart: configure and activate at start-up (no lifecycle manager needed).
         sensor_qos: 'sensor_data' (best effort, the contract) or 'reliable' (lockstep runs).
@@ -68,6 +73,8 @@ class PolicyNodeConfig:
     control_rate: float = 20.0
     stale_timeout: float = 0.5
     lockstep_timeout: float = 60.0
+    service_timeout: float = 5.0
+    service_retries: int = 1
     auto_execute: bool = False
     autostart: bool = True
     sensor_qos: str = "sensor_data"
@@ -81,6 +88,8 @@ class PolicyNodeConfig:
             raise ValueError(f"mode must be realtime|lockstep and sensor_qos sensor_data|reliable, got {self}")
         if self.control_rate <= 0 or self.stale_timeout <= 0 or self.max_skills < 1:
             raise ValueError("need control_rate > 0, stale_timeout > 0, max_skills >= 1")
+        if self.lockstep_timeout <= 0 or self.service_timeout <= 0 or self.service_retries < 0:
+            raise ValueError("need lockstep_timeout > 0, service_timeout > 0, service_retries >= 0")
 
 
 class PolicyNode(LifecycleNode):
@@ -93,6 +102,10 @@ class PolicyNode(LifecycleNode):
         self.active, self.state, self.reason = False, "unconfigured", ""
         self.plan, self.subgoals, self.skills, self.start_requested = None, {}, None, False
         self.busy_since: float | None = None
+        # The outstanding simulator call: (sequence number, client, attempt, future). Answers to
+        # any other sequence number (a call given up, stopped or replaced) are ignored.
+        self._pending: tuple | None = None
+        self._seq = 0
 
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state) -> TransitionCallbackReturn:
@@ -239,6 +252,8 @@ class PolicyNode(LifecycleNode):
                 self._abort(f"no observation {cfg.lockstep_timeout:g} s after a step", level="ERROR")
             return
         if self.busy_since is not None:
+            if self._pending is not None and time.monotonic() - self.busy_since > cfg.service_timeout:
+                self._retry_call()
             return
         if self.obs.age() > cfg.stale_timeout:
             self._abort("stale observation", level="WARN")
@@ -306,15 +321,41 @@ class PolicyNode(LifecycleNode):
             if name in self.gap_pubs:
                 self.gap_pubs[name].publish(Float64(data=0.0))
 
-    def _call(self, client) -> None:
+    def _call(self, client, attempt: int = 1) -> None:
         if not client.service_is_ready() and not client.wait_for_service(timeout_sec=5.0):
             self._abort(f"service {client.srv_name} not available", level="ERROR")
             return
         self.obs.mark_all_seen()
         self.busy_since = time.monotonic()
-        client.call_async(Trigger.Request()).add_done_callback(self._on_response)
+        self._seq += 1
+        future = client.call_async(Trigger.Request())
+        self._pending = (self._seq, client, attempt, future)
+        future.add_done_callback(lambda f, seq=self._seq: self._on_response(seq, f))
 
-    def _on_response(self, future) -> None:
+    def _retry_call(self) -> None:
+        """Realtime: the reset's answer is overdue; call again, or stop once the retries are spent."""
+        _, client, attempt, _ = self._pending
+        cfg = self.config
+        waited = (f"no answer from {self.resolve_service_name(client.srv_name)} {cfg.service_timeout:g} s "
+                  f"after call {attempt}")
+        if attempt > cfg.service_retries:
+            self._abort(f"{waited} of {attempt}", level="ERROR")
+            return
+        self._forget_pending()
+        self.get_logger().warn(f"{waited}; calling again ({attempt + 1} of {cfg.service_retries + 1})")
+        self._call(client, attempt + 1)
+
+    def _forget_pending(self) -> None:
+        """Drop the outstanding call: its answer, if one still comes, is ignored."""
+        if self._pending is not None:
+            _, client, _, future = self._pending
+            client.remove_pending_request(future)
+            self._pending = None
+
+    def _on_response(self, seq: int, future) -> None:
+        if self._pending is None or self._pending[0] != seq:
+            return  # the answer to a call given up or abandoned (timed out, stopped, new plan)
+        self._pending = None
         r = future.result()
         if r is None or not r.success:
             self._abort(f"simulator call failed: {getattr(r, 'message', 'no response')}", level="ERROR")
@@ -327,6 +368,7 @@ class PolicyNode(LifecycleNode):
         if self.models is not None and self.config.mode == "realtime":
             self._stop_tools()
         was = self.skills is not None
+        self._forget_pending()
         self.skills, self.busy_since = None, None
         if was or level != "OK":
             self._set_state("stopped", reason, level)

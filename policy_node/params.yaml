@@ -7,6 +7,9 @@ policy_node:
     mode: realtime          # lockstep: drives /sim/step (sim_node mode lockstep)
     control_rate: 20.0
     stale_timeout: 0.5
+    lockstep_timeout: 60.0  # lockstep: stop when a step's observation takes longer, s
+    service_timeout: 5.0    # realtime: call /sim/reset_tools again when its answer takes longer, s
+    service_retries: 1      # realtime: repeated reset calls before stopping with an ERROR
     auto_execute: false     # true: execute every new /plan without /policy/start
     autostart: true         # configure + activate at start-up
     sensor_qos: sensor_data

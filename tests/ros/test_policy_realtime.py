@@ -93,10 +93,17 @@ def _start(s) -> float:
     return t0
 
 
-def _wait_state(s, prefix: str, since: float, timeout: float = 30.0) -> str:
-    got = s["probe"].spin_until(lambda: [m for t, m in s["states"] if t >= since and m.startswith(prefix)],
-                                timeout, f"policy state {prefix!r}")
-    return got[0]
+def _wait_state(s, prefix: str, since: float, timeout: float = 30.0, fail_on: str | None = None) -> str:
+    """The first policy state since ``since`` starting with ``prefix``; fails at once on ``fail_on``."""
+    def seen():
+        for t, m in s["states"]:
+            if t >= since and fail_on and m.startswith(fail_on):
+                raise AssertionError(f"policy went {m!r} while waiting for {prefix!r}:\n"
+                                     f"{s['procs']['policy'].text()[-3000:]}")
+            if t >= since and m.startswith(prefix):
+                return m
+        return None
+    return s["probe"].spin_until(seen, timeout, f"policy state {prefix!r}")
 
 
 def _all_stopped_after(s, t_stop: float) -> None:
@@ -150,7 +157,7 @@ def test_new_plan_stops_then_full_execution_with_resets(stack):
     # A wait, not a bound: both skills at the control rate against a real-time sim_node. On a slow
     # shared machine the sim steps slower than real time and the episode took over 60 s once
     # (passing in the run before); the wait ends as soon as the state is reached.
-    _wait_state(s, "finished", t0, timeout=180.0)
+    _wait_state(s, "finished", t0, timeout=180.0, fail_on="stopped")
     # both skills ran on their own tools; the sim counted the tool reset between them
     for tool in plan["skills"]:
         assert any(m for tt, m in s["twists"][tool] if tt > t0), f"skill {tool} never moved"
