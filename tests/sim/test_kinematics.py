@@ -1,5 +1,6 @@
-"""Tool kinematics: one implementation on two array backends (numpy for env.step, torch for
-differentiable rollouts), checked against explicit formulas and against each other."""
+"""Tool kinematics on two array backends (numpy for env.step, torch for differentiable rollouts),
+checked against explicit formulas and against each other: numpy's closed-form path for moving
+tools against the generic array-API formulas that torch runs."""
 
 import numpy as np
 import pytest
