@@ -200,7 +200,10 @@ def test_skill_hash_leaves_out_other_tools_contact_terms():
     assert [t.tool for t in cr.loss.contact_terms] == ["knife"]
     assert "contact_terms" not in _hashed_task(cr, "gripper")["loss"]
     assert _hashed_task(cr, "knife")["loss"]["contact_terms"] == [{"tool": "knife", "weight": 1.0, "power": 1.0}]
-    assert "contact_terms" not in _hashed_task(load_task("LiftSpread"))["loss"]
+    assert "contact_terms" not in _hashed_task(load_task("GatherTransport"))["loss"]
+    ls = load_task("LiftSpread")  # the pin's term: the spatula's demos hash as if it were not there
+    assert "contact_terms" not in _hashed_task(ls, "spatula")["loss"]
+    assert _hashed_task(ls, "rolling_pin")["loss"]["contact_terms"] == [{"tool": "rolling_pin", "weight": 1.0, "power": 1.0}]
     full = config_hash("CutRearrange", "cpu", "fast", None)
     assert config_hash("CutRearrange", "cpu", "fast", None, skill="knife") == full
     assert config_hash("CutRearrange", "cpu", "fast", None, skill="gripper") != full

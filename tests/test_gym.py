@@ -130,6 +130,25 @@ def test_single_tool_actions_and_bad_actions():
     e.close()
 
 
+def test_contact_term_follows_per_tool_weights():
+    """The reward's contact term is on when a contact tool has its own positive weight, even with
+    the global weight 0, and off when no contact tool has any."""
+    import dataclasses
+
+    from diffskill_ros.config import ContactTerm
+
+    task = load_task("LiftSpread")
+    only_pin = dataclasses.replace(task, loss=dataclasses.replace(
+        task.loss, contact_weight=0.0, contact_terms=(ContactTerm("rolling_pin", 1.0, 1.0),)))
+    for tools, on in (("rolling_pin", True), ("spatula", False)):
+        e = DiffSkillEnv(only_pin, tools=tools, profile=PROFILE)
+        assert e.use_contact is on, tools
+        e.reset(seed=0)
+        info = e.step(np.zeros(e.action_space.shape, np.float32))[4]
+        assert (info["contact"] > 0) is on, (tools, info["contact"])  # the pin starts above the dough
+        e.close()
+
+
 def test_divergence_terminates_cleanly(env, monkeypatch):
     from diffskill_ros.sim.env import SimulationDiverged
     obs0, _ = env.reset(seed=2)

@@ -44,7 +44,18 @@ skills:
   - {name: rolling_pin, tools: [rolling_pin], contact: [rolling_pin]}
   - {name: all, tools: [spatula, rolling_pin], contact: [spatula, rolling_pin]}
 camera: {center: [0.55, 0.07, 0.5], phi: -0.5, theta: 0.0, radius: 0.75, fov_deg: 60.0}   # single_stage ymls
-loss: {sinkhorn_p: 1, sinkhorn_blur: 0.001, subsample: 500, contact_weight: 0.001, velocity_weight: 0.02}
+# The rolling pin's contact term is the knife's (CutRearrange): unsquared min distance, weight 1.
+# The original had none for the roller (and put the spatula's on the pin, the bug above). Measured
+# (fast preset, 80 iterations, the 11 board_sphere -> flat_box configurations of LiftSpread train
+# 0-39, 10 substeps): with the squared 1e-3 term the pin missed the dough in 6 of 11 demos (NI
+# below 0.01); with this one NI >= 0.386 in all 11. Spread is that stage on its own.
+loss:
+  sinkhorn_p: 1
+  sinkhorn_blur: 0.001
+  subsample: 500
+  contact_weight: 0.001
+  velocity_weight: 0.02
+  contact_terms: [{tool: rolling_pin, weight: 1.0, power: 1.0}]
 # Seeded (initial state, goal) generator (diffskill_ros/tasks/generators.py). Every key is
 # required; unknown keys are rejected. Differences from the original liftspread_generator.py:
 #  - radii, positions and sizes are drawn uniformly over the original's linspace ranges (not on its

@@ -185,10 +185,11 @@ class DiffSkillEnv(gym.Env):
         self.norm = Normalization(depth_near=float(depth_range[0]), depth_far=float(depth_range[1]))
         self.loss = (self.task.loss if subsample is None
                      else dataclasses.replace(self.task.loss, subsample=int(subsample)))
-        self.use_contact = bool(contact) and self.loss.contact_weight > 0 and bool(self.contact_tools)
         self._act_tools = self.task.actuated_tools
         self._contact_mask = torch.tensor([1.0 if t.name in self.contact_tools else 0.0 for t in self._act_tools])
         self._contact_wp = contact_weights(self.loss, self._act_tools)   # per-tool (weights, powers)
+        # On when any contact tool has a positive weight (its own term's, or the global one).
+        self.use_contact = bool(contact) and bool((self._contact_mask * self._contact_wp[0] > 0).any())
 
         self.dough = DoughEnv(self.task, profile)
         cam = self.dough.camera
