@@ -146,3 +146,26 @@ def test_task_particles_per_cell_override():
         assert r.p_vol * r.particle_density == pytest.approx(1.0)
     assert resolve(paper, cr.physics).particle_density * resolve(paper, cr.physics).dx ** 3 == \
         pytest.approx(paper.particles_per_cell)
+
+
+def test_liftspread_board_inits_have_their_own_x_range():
+    """Version 2 widens only the board_sphere *inits* (the pin's starts): spatula_sphere
+    configurations, the whole test split among them, are the same arrays as with version 1's range."""
+    wide = load_task("LiftSpread")
+    lo, hi = wide.generator["board_sphere_init_x"]
+    assert (lo, hi) == (0.16, 0.42) and wide.generator["version"] == "2"
+    narrow = load_task("LiftSpread", {"generator": {"board_sphere_init_x": [0.32, 0.38]}})
+    board_inits = 0
+    for split, i in [("test", k) for k in range(4)] + [("train", k) for k in range(12)]:
+        a, b = make_configuration(wide, split, i), make_configuration(narrow, split, i)
+        assert a.stage == b.stage
+        if a.stage.startswith("spatula_sphere"):
+            assert np.array_equal(a.init_particles, b.init_particles)
+            assert np.array_equal(a.goal_particles, b.goal_particles)
+        else:
+            board_inits += 1
+            assert lo <= a.params["x_init"] <= hi and 0.32 <= b.params["x_init"] <= 0.38
+            assert abs(float(a.init_particles[:, 0].mean()) - a.params["x_init"]) < 0.01
+            assert np.array_equal(a.goal_particles, b.goal_particles)  # goals keep board_sphere_x
+    assert board_inits >= 3
+    assert all(make_configuration(wide, "test", k).stage.startswith("spatula_sphere") for k in range(4))

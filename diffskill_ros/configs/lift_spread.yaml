@@ -65,7 +65,7 @@ loss:
 #  - one configuration = one (init, goal) pair drawn from `pairs` for its split.
 generator:
   kind: liftspread
-  version: "1"
+  version: "2"
   clearance: 0.002                 # m between the dough and the surface it rests on
   sampling: jittered               # original: uniform
   particles_by_profile: {}         # explicit counts per profile name; otherwise particle density
@@ -77,6 +77,12 @@ generator:
   same_radius: false               # init and goal spheres draw their radii independently (original)
   sphere_radius: [0.04, 0.07]      # m
   board_sphere_x: [0.32, 0.38]     # m, sphere centre x on the board (z = board centre z)
+  board_sphere_init_x: [0.16, 0.42] # m, the same for board_sphere *inits*, the rolling pin's starts.
+                                   # Version 2 (version 1 and the original: 0.32-0.38, as the goals):
+                                   # the spatula's demos leave the dough's centre at x 0.14-0.42 (17
+                                   # spatula_sphere demos of session 14), so the pin was trained only on
+                                   # starts it rarely gets in a chain. Test configurations (all
+                                   # spatula_sphere inits) are the same in both versions.
   flat_width: [0.26, 0.30]         # m, x extent of the flat target
   flat_thickness: [0.025, 0.04]    # m, y extent
   flat_depth: 0.16                 # m, z extent

@@ -78,6 +78,7 @@ generator:
   same_radius: false               # flat goal drawn independently (as LiftSpread)
   sphere_radius: [0.04, 0.07]      # m
   board_sphere_x: [0.32, 0.38]     # m, sphere centre x on the board (z = board centre z)
+  board_sphere_init_x: [0.32, 0.38]  # m, the same for board_sphere inits (LiftSpread widens it)
   flat_width: [0.26, 0.30]         # m, x extent of the flat target
   flat_thickness: [0.025, 0.04]    # m, y extent
   flat_depth: 0.16                 # m, z extent

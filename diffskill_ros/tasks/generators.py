@@ -48,7 +48,7 @@ MAX_ATTEMPTS = 50
 
 _COMMON_KEYS = {"kind", "version", "clearance", "sampling", "particles_by_profile", "splits", "pairs"}
 _KEYS = {
-    "liftspread": _COMMON_KEYS | {"same_radius", "sphere_radius", "board_sphere_x", "flat_width",
+    "liftspread": _COMMON_KEYS | {"same_radius", "sphere_radius", "board_sphere_x", "board_sphere_init_x", "flat_width",
                                   "flat_thickness", "flat_depth", "flat_x", "roller_x_shift", "roller_height"},
     "gather_transport": _COMMON_KEYS | {"scatter_xz_lo", "scatter_xz_hi", "scatter_height", "n_seeds",
                                         "copies_per_seed", "copies_per_seed_by_profile", "sigma", "y_noise_scale",
@@ -373,7 +373,9 @@ def _gen_liftspread(ctx: _Context, rng: np.random.Generator, init_kind: str, goa
     r0 = _u(rng, p["sphere_radius"])
     params: dict[str, Any] = {"r_init": r0}
     if init_kind == "board_sphere":
-        x0 = _u(rng, p["board_sphere_x"])
+        # Its own range: the pin's demos start here, and the spatula deposits the dough wider
+        # than its board_sphere goals (lift_spread.yaml).
+        x0 = _u(rng, p["board_sphere_init_x"])
         init = ctx.sphere_on(rng, x0, board.init_pos[2], r0)
     else:  # spatula_sphere: centred on the spatula
         x0 = float(spatula.init_pos[0])
