@@ -239,3 +239,41 @@ def test_reuse_copies_demos_of_the_same_jobs_and_recomputes_the_rest(tmp_path):
     assert pin.meta.extra["skill_config_hash"] == job_settings_hash(j)  # each demo records its own
     with pytest.raises(FileNotFoundError, match="not a dataset"):
         gen(tmp_path / "f", 1, skills=["spatula"], reuse=[tmp_path / "nothing"])
+
+
+def test_reuse_by_configuration_content_survives_a_generator_change(tmp_path):
+    """A demo whose settings hashes no longer match (as after a generator change) is still taken
+    when its recorded demo_inputs_hash (settings without the generator + the configuration's
+    arrays) is the job's; a different configuration under the same name is not."""
+    import dataclasses
+
+    from diffskill_ros.data.manifest import record_trajectory
+    from diffskill_ros.data.trajectory import write_trajectory
+    from diffskill_ros.generate import plan_jobs
+    from diffskill_ros.generate.jobs import configuration_sha256, demo_inputs_hash
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import make_configuration
+
+    src = tmp_path / "a"
+    gen = lambda out, **kw: generate("Lift", 2, out, skills=["spatula"], workers=0, profile="tiny", iterations=1,
+                                     progress=False, horizon=H, log=lambda s: None, **kw)
+    assert gen(src)["done"] == 2
+    jobs = plan_jobs("Lift", 2, ["spatula"], str(src), "tiny", "fast", 1, horizon=H)
+    m = Manifest.load(src)
+    for j, forged in zip(jobs, (None, "0" * 16)):  # config 0: the honest content hash; config 1: another's
+        tr = read_trajectory(src / j.filename)
+        assert tr.meta.extra["demo_inputs_hash"] == demo_inputs_hash(j)
+        extra = {**tr.meta.extra, "skill_config_hash": "old-generator"}
+        if forged:
+            extra["demo_inputs_hash"] = forged
+        tr = dataclasses.replace(tr, meta=dataclasses.replace(tr.meta, config_hash="old-generator", extra=extra))
+        record_trajectory(src, j.filename, write_trajectory(src / j.filename, tr), tr.meta, tr.horizon)
+    assert Manifest.load(src).config_hash == m.config_hash
+    b = gen(tmp_path / "b", reuse=[src])
+    assert (b["reused"], b["done"]) == (1, 1)
+    assert (tmp_path / "b" / jobs[0].filename).read_bytes() == (src / jobs[0].filename).read_bytes()
+    # the content hash sees exactly what the generator change touched (LiftSpread version 2)
+    wide, narrow = load_task("LiftSpread"), load_task("LiftSpread", {"generator": {"board_sphere_init_x": [0.32, 0.38]}})
+    for i in range(6):
+        a, c = make_configuration(wide, "train", i), make_configuration(narrow, "train", i)
+        assert (configuration_sha256(a) == configuration_sha256(c)) == a.stage.startswith("spatula_sphere")

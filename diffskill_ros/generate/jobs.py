@@ -78,14 +78,17 @@ def trajopt_config(task, job: Job):
     return preset(job.preset, task, **kw)
 
 
-def _hashed_task(task, skill: str | None = None) -> dict:
+def _hashed_task(task, skill: str | None = None, generator: bool = True) -> dict:
     """``to_dict(task)`` as the config hash sees it.
 
     ``loss.contact_terms`` keeps only the tools in ``skill``'s contact term when a skill is given
     (another tool's term cannot change that skill's demos), and the key is left out when empty, so
-    datasets made before the field existed keep their hash.
+    datasets made before the field existed keep their hash. ``generator=False`` leaves out the
+    generator's parameters (:func:`demo_inputs_hash` counts the configuration by content instead).
     """
     d = to_dict(task)
+    if not generator:
+        d.pop("generator", None)
     terms = d["loss"].pop("contact_terms", [])
     if skill is not None:
         contact = set(task.skill(skill).contact)
@@ -96,19 +99,20 @@ def _hashed_task(task, skill: str | None = None) -> dict:
 
 
 def config_hash(task_name: str, profile: str, preset: str, iterations: int | None, horizon: int | None = None,
-                skill_iterations=None, skill: str | None = None) -> str:
+                skill_iterations=None, skill: str | None = None, generator: bool = True) -> str:
     """SHA-256 (16 hex) of the task config, the profile, the horizon and the optimiser settings (seed excluded).
 
     ``skill_iterations`` (skill -> iterations) enters the hash only when non-empty, so datasets
     made without it keep their hash (and stay resumable). ``skill``: the hash of the settings
     that one skill's demos depend on (:func:`_hashed_task`); None = the whole dataset's.
+    ``generator=False``: without the task's generator parameters.
     """
     from diffskill_ros.config import PROFILES
     from diffskill_ros.tasks import load_task
     from diffskill_ros.trajopt.config import preset as make_preset
     task = load_task(task_name)
     cfg = make_preset(preset, task, **({} if iterations is None else {"iterations": int(iterations)}))
-    d = {"task": _hashed_task(task, skill), "profile": to_dict(PROFILES[profile]), "horizon": horizon or task.horizon,
+    d = {"task": _hashed_task(task, skill, generator), "profile": to_dict(PROFILES[profile]), "horizon": horizon or task.horizon,
          "trajopt": {k: v for k, v in asdict(cfg).items() if k not in ("seed", "progress", "torch_threads")}}
     if skill_iterations:
         d["skill_iterations"] = {k: int(v) for k, v in sorted(dict(skill_iterations).items())}
@@ -119,6 +123,44 @@ def job_settings_hash(job: Job) -> str:
     """The config hash of a dataset made with this job's settings for every skill, counting only
     the contact terms of its own skill (``config_hash(skill=...)``); recorded in every demo."""
     return config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill)
+
+
+def configuration_sha256(conf) -> str:
+    """SHA-256 (16 hex) of what a demo sees of its configuration: the init and goal particles
+    (float32, shapes included), the tools' start overrides (float64) and the stage name."""
+    h = hashlib.sha256()
+    for a in (conf.init_particles, conf.goal_particles):
+        a = np.ascontiguousarray(a, np.float32)
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    for k in sorted(conf.tool_overrides):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(conf.tool_overrides[k], np.float64).tobytes())
+    h.update(str(conf.stage).encode())
+    return h.hexdigest()[:16]
+
+
+def demo_inputs_hash(job: Job, conf=None) -> str:
+    """Hash (16 hex) of everything a job's demo depends on, with its configuration by content.
+
+    That is the skill's settings without the generator's parameters
+    (``config_hash(skill=..., generator=False)``), the optimiser's seed and
+    :func:`configuration_sha256`. Demos with equal hashes are the same demo (up to the host CPU's
+    code generation), whatever generator parameters drew their configuration: a generator change
+    that leaves a configuration's arrays alone (LiftSpread version 2 widened only the board inits)
+    keeps its demos reusable. Recorded in every demo as ``extra['demo_inputs_hash']``.
+
+    Args:
+        conf: the job's configuration if already made (else it is generated, a few ms).
+    """
+    if conf is None:
+        from diffskill_ros.tasks import load_task
+        from diffskill_ros.tasks.generators import make_configuration
+        conf = make_configuration(load_task(job.task), job.split, job.index, job.seed, job.profile)
+    settings = config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill,
+                           generator=False)
+    key = json.dumps([settings, job.optimizer_seed(), configuration_sha256(conf)])
+    return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
 def get_env(task_name: str, profile: str):
@@ -191,7 +233,7 @@ def make_demo(job: Job, chash: str):
                "best_iteration": int(res.best_iteration), "restart": res.restart,
                "initial_loss": float(res.initial_loss), "optimizer_ni": float(res.normalized_improvement),
                "stage": conf.stage, "configuration_generator": conf.generator_version,
-               "skill_config_hash": job_settings_hash(job),
+               "skill_config_hash": job_settings_hash(job), "demo_inputs_hash": demo_inputs_hash(job, conf),
                "settle_steps": cfg.settle_steps, "reset_steps": int(rm.n_steps),
                "reset_converged": bool(rm.converged), "reset_frame_steps": rm.frame_steps.tolist(),
                "timings": {**{k: round(v, 3) for k, v in res.timings.items()}, "optimize_s": round(t_opt, 3),

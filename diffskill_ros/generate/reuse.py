@@ -12,7 +12,11 @@ version, horizon), and it was made with the job's settings: its recorded config 
 source dataset's) or its recorded skill-level hash (``extra['skill_config_hash']``, since session
 12) is either the destination dataset's hash or :func:`job_settings_hash`, the hash of the
 settings this skill's demos depend on. Those leave out other tools' contact terms, so a demo of
-the gripper survives a change of the knife's term. Anything else is recomputed. Copies are
+the gripper survives a change of the knife's term. Since session 15 a demo also records
+``extra['demo_inputs_hash']`` (:func:`~diffskill_ros.generate.jobs.demo_inputs_hash`: its settings
+without the generator's parameters, plus its configuration's arrays by content); a demo whose
+recorded value equals the job's is taken too, so a generator change keeps the demos of every
+configuration it left alone. Anything else is recomputed. Copies are
 atomic and byte-identical (the file keeps its original metadata, wall times included).
 """
 
@@ -22,7 +26,7 @@ import os
 from pathlib import Path
 from typing import Callable, Sequence
 
-from diffskill_ros.generate.jobs import GENERATOR_VERSION, Job, job_settings_hash  # noqa: F401 - re-exported
+from diffskill_ros.generate.jobs import GENERATOR_VERSION, Job, demo_inputs_hash, job_settings_hash  # noqa: F401
 
 
 def find_reusable(job: Job, dataset_hash: str, manifests: Sequence[tuple[Path, object]],
@@ -39,6 +43,7 @@ def find_reusable(job: Job, dataset_hash: str, manifests: Sequence[tuple[Path, o
     from diffskill_ros.tasks import load_task
 
     want_hashes = {dataset_hash, job_settings_hash(job)}
+    inputs_hash = None  # computed on the first candidate that needs it (it makes the configuration)
     horizon = job.horizon or load_task(job.task).horizon
     for d, m in manifests:
         entry = m.trajectories.get(job.filename)
@@ -58,6 +63,11 @@ def find_reusable(job: Job, dataset_hash: str, manifests: Sequence[tuple[Path, o
                 log(f"reuse: {d / job.filename} refused: it is another job's demo")
             continue
         if mt.config_hash not in want_hashes and mt.extra.get("skill_config_hash") not in want_hashes:
+            recorded = mt.extra.get("demo_inputs_hash")
+            if recorded is not None:
+                inputs_hash = inputs_hash or demo_inputs_hash(job)
+                if recorded == inputs_hash:
+                    return d / job.filename, entry.sha256, mt, tr.horizon
             if log:
                 log(f"reuse: {d / job.filename} refused: made with other settings (config hash {mt.config_hash})")
             continue
