@@ -86,13 +86,16 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         rl_run=a.rl_run)
 
 
-def _load_episode(path: Path, fingerprint: str) -> dict[str, Any] | None:
-    """The finished episode row at ``path`` if it was made with the same settings, else None."""
+def _load_episode(path: Path, fingerprint: str, configuration: str) -> dict[str, Any] | None:
+    """The finished episode row at ``path`` if it was made with the same settings on the same
+    configuration (``Configuration.content_sha256``: a generator change can redraw index i), else None."""
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
         return None  # absent or unreadable (a kill mid-write leaves only a temp file): rerun it
     if not isinstance(doc, dict) or doc.get("fingerprint") != fingerprint or not isinstance(doc.get("row"), dict):
+        return None
+    if doc.get("configuration") != configuration:
         return None
     return doc["row"]
 
@@ -133,13 +136,14 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
     fingerprint = cfg.fingerprint()
     for i in cfg.indices():
         row_path = media / f"config_{i}.json"
-        row = None if fresh else _load_episode(row_path, fingerprint)
+        conf = make_configuration(task, cfg.split, i, cfg.seed, profile=cfg.profile)
+        conf_sha = conf.content_sha256()
+        row = None if fresh else _load_episode(row_path, fingerprint, conf_sha)
         if row is not None:
             rows.append(row)
             log(f"{cfg.task} {cfg.method} config {i}: NI {row['normalized_improvement']:.3f} (finished earlier, "
                 f"{row_path})")
             continue
-        conf = make_configuration(task, cfg.split, i, cfg.seed, profile=cfg.profile)
         if cfg.through_ros:
             ros = importlib.import_module("ros_tools.episode")
             frames, plan, subgoals, goal, wall = ros.run_episode(cfg, i)
@@ -157,7 +161,7 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
         if cfg.video:
             write_video(media / f"config_{i}.mp4", ep, cfg.fps)
         rows.append(ep.summary())
-        atomic_write_bytes(row_path, lambda f: f.write(json.dumps({"fingerprint": fingerprint, "row": rows[-1]},
+        atomic_write_bytes(row_path, lambda f: f.write(json.dumps({"fingerprint": fingerprint, "configuration": conf_sha, "row": rows[-1]},
                                                                   default=json_default).encode()))
         log(f"{cfg.task} {cfg.method} config {i} ({conf.stage}): NI {ep.final_ni:.3f}"
             f"{' success' if ep.success else ''}, plan {(ep.plan or {}).get('skills')}, {ep.wall_s:.1f} s")

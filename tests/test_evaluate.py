@@ -114,6 +114,16 @@ def test_episodes_resume_and_ranges_merge(tiny_models, tmp_path):
     logs.clear()
     run_evaluation(tiny_config(tiny_models, tmp_path, configs=2, **quiet), log=logs.append)
     assert sum("finished earlier" in m for m in logs) == 1 and "config 0:" in next(m for m in logs if "earlier" in m)
+    # an episode of another configuration under the same index (a generator change) is rerun too
+    row0 = tmp_path / "LiftSpread_diffskill" / "config_0.json"
+    doc = json.loads(row0.read_text())
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import make_configuration
+    assert doc["configuration"] == make_configuration(load_task("LiftSpread"), "test", 0, profile="tiny").content_sha256()
+    row0.write_text(json.dumps({**doc, "configuration": "0" * 16}))
+    logs.clear()
+    run_evaluation(tiny_config(tiny_models, tmp_path, configs=2, **quiet), log=logs.append)
+    assert sum("finished earlier" in m for m in logs) == 1 and "config 1:" in next(m for m in logs if "earlier" in m)
     logs.clear()
     changed = EvalConfig(**{**tiny_config(tiny_models, tmp_path, configs=2, **quiet).__dict__, "metric_seed": 1})
     run_evaluation(changed, log=logs.append)

@@ -250,7 +250,7 @@ def test_reuse_by_configuration_content_survives_a_generator_change(tmp_path):
     from diffskill_ros.data.manifest import record_trajectory
     from diffskill_ros.data.trajectory import write_trajectory
     from diffskill_ros.generate import plan_jobs
-    from diffskill_ros.generate.jobs import configuration_sha256, demo_inputs_hash
+    from diffskill_ros.generate.jobs import demo_inputs_hash
     from diffskill_ros.tasks import load_task
     from diffskill_ros.tasks.generators import make_configuration
 
@@ -276,4 +276,4 @@ def test_reuse_by_configuration_content_survives_a_generator_change(tmp_path):
     wide, narrow = load_task("LiftSpread"), load_task("LiftSpread", {"generator": {"board_sphere_init_x": [0.32, 0.38]}})
     for i in range(6):
         a, c = make_configuration(wide, "train", i), make_configuration(narrow, "train", i)
-        assert (configuration_sha256(a) == configuration_sha256(c)) == a.stage.startswith("spatula_sphere")
+        assert (a.content_sha256() == c.content_sha256()) == a.stage.startswith("spatula_sphere")

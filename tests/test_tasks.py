@@ -150,7 +150,8 @@ def test_task_particles_per_cell_override():
 
 def test_liftspread_board_inits_have_their_own_x_range():
     """Version 2 widens only the board_sphere *inits* (the pin's starts): spatula_sphere
-    configurations, the whole test split among them, are the same arrays as with version 1's range."""
+    configurations are the same arrays as with version 1's range; the test split is the
+    original's evaluation pairs, spatula_sphere -> flat_box."""
     wide = load_task("LiftSpread")
     lo, hi = wide.generator["board_sphere_init_x"]
     assert (lo, hi) == (0.16, 0.42) and wide.generator["version"] == "2"
@@ -168,4 +169,4 @@ def test_liftspread_board_inits_have_their_own_x_range():
             assert abs(float(a.init_particles[:, 0].mean()) - a.params["x_init"]) < 0.01
             assert np.array_equal(a.goal_particles, b.goal_particles)  # goals keep board_sphere_x
     assert board_inits >= 3
-    assert all(make_configuration(wide, "test", k).stage.startswith("spatula_sphere") for k in range(4))
+    assert {make_configuration(wide, "test", k).stage for k in range(8)} == {"spatula_sphere->flat_box"}

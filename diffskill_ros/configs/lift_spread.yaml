@@ -73,7 +73,9 @@ generator:
   pairs:                           # (init kind, goal kind), one drawn uniformly per configuration
     train: [[board_sphere, board_sphere], [board_sphere, flat_box], [spatula_sphere, board_sphere], [spatula_sphere, flat_box]]
     val: [[board_sphere, board_sphere], [board_sphere, flat_box], [spatula_sphere, board_sphere], [spatula_sphere, flat_box]]
-    test: [[spatula_sphere, board_sphere], [spatula_sphere, flat_box], [spatula_sphere, flat_box]]  # eval pairs start on the spatula
+    test: [[spatula_sphere, flat_box]]  # the original's evaluation pairs (104->109, 104->112, 106->143,
+                                        # 106->166, 107->185: all on the spatula, all flat targets); version 1
+                                        # also drew sphere targets for a third of them
   same_radius: false               # init and goal spheres draw their radii independently (original)
   sphere_radius: [0.04, 0.07]      # m
   board_sphere_x: [0.32, 0.38]     # m, sphere centre x on the board (z = board centre z)
@@ -81,8 +83,8 @@ generator:
                                    # Version 2 (version 1 and the original: 0.32-0.38, as the goals):
                                    # the spatula's demos leave the dough's centre at x 0.14-0.42 (17
                                    # spatula_sphere demos of session 14), so the pin was trained only on
-                                   # starts it rarely gets in a chain. Test configurations (all
-                                   # spatula_sphere inits) are the same in both versions.
+                                   # starts it rarely gets in a chain. Goals and spatula_sphere inits
+                                   # are drawn as in version 1.
   flat_width: [0.26, 0.30]         # m, x extent of the flat target
   flat_thickness: [0.025, 0.04]    # m, y extent
   flat_depth: 0.16                 # m, z extent

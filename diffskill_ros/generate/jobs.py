@@ -125,27 +125,12 @@ def job_settings_hash(job: Job) -> str:
     return config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill)
 
 
-def configuration_sha256(conf) -> str:
-    """SHA-256 (16 hex) of what a demo sees of its configuration: the init and goal particles
-    (float32, shapes included), the tools' start overrides (float64) and the stage name."""
-    h = hashlib.sha256()
-    for a in (conf.init_particles, conf.goal_particles):
-        a = np.ascontiguousarray(a, np.float32)
-        h.update(repr(a.shape).encode())
-        h.update(a.tobytes())
-    for k in sorted(conf.tool_overrides):
-        h.update(k.encode())
-        h.update(np.ascontiguousarray(conf.tool_overrides[k], np.float64).tobytes())
-    h.update(str(conf.stage).encode())
-    return h.hexdigest()[:16]
-
-
 def demo_inputs_hash(job: Job, conf=None) -> str:
     """Hash (16 hex) of everything a job's demo depends on, with its configuration by content.
 
     That is the skill's settings without the generator's parameters
-    (``config_hash(skill=..., generator=False)``), the optimiser's seed and
-    :func:`configuration_sha256`. Demos with equal hashes are the same demo (up to the host CPU's
+    (``config_hash(skill=..., generator=False)``), the optimiser's seed and the configuration's
+    ``Configuration.content_sha256``. Demos with equal hashes are the same demo (up to the host CPU's
     code generation), whatever generator parameters drew their configuration: a generator change
     that leaves a configuration's arrays alone (LiftSpread version 2 widened only the board inits)
     keeps its demos reusable. Recorded in every demo as ``extra['demo_inputs_hash']``.
@@ -159,7 +144,7 @@ def demo_inputs_hash(job: Job, conf=None) -> str:
         conf = make_configuration(load_task(job.task), job.split, job.index, job.seed, job.profile)
     settings = config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill,
                            generator=False)
-    key = json.dumps([settings, job.optimizer_seed(), configuration_sha256(conf)])
+    key = json.dumps([settings, job.optimizer_seed(), conf.content_sha256()])
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 

@@ -29,6 +29,7 @@ the gripper as its two finger boxes), and at most ``profile.max_particles`` part
 
 from __future__ import annotations
 
+import hashlib
 import math
 import zlib
 from dataclasses import dataclass, field
@@ -106,6 +107,21 @@ class Configuration:
     def tool_init_pos(self, tool: ToolSpec) -> np.ndarray:
         """Start position (3,) of ``tool`` in this configuration (override or the spec's init_pos)."""
         return np.asarray(self.tool_overrides.get(tool.name, tool.init_pos), np.float64)
+
+    def content_sha256(self) -> str:
+        """SHA-256 (16 hex) of what an episode or a demo sees of this configuration: the init and
+        goal particles (float32, shapes included), the tools' start overrides (float64) and the
+        stage. Generator parameters that leave these alone leave it alone."""
+        h = hashlib.sha256()
+        for a in (self.init_particles, self.goal_particles):
+            a = np.ascontiguousarray(a, np.float32)
+            h.update(repr(a.shape).encode())
+            h.update(a.tobytes())
+        for k in sorted(self.tool_overrides):
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(self.tool_overrides[k], np.float64).tobytes())
+        h.update(str(self.stage).encode())
+        return h.hexdigest()[:16]
 
 
 # ----------------------------------------------------------------------------- public API
