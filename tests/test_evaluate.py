@@ -104,6 +104,8 @@ def test_episodes_resume_and_ranges_merge(tiny_models, tmp_path):
     assert [e["index"] for e in second["episodes"]] == [1]
     row1 = tmp_path / "LiftSpread_diffskill" / "config_1.json"
     assert json.loads(row1.read_text())["row"]["index"] == 1
+    after = second["episodes"][0]["ni_after_skill"]  # each of the plan's 2 skills, then the end (settled)
+    assert len(after) == 3 and after[-1] == second["episodes"][0]["normalized_improvement"]
     logs.clear()
     both = run_evaluation(tiny_config(tiny_models, tmp_path, configs=2, **quiet), log=logs.append)
     assert [e["index"] for e in both["episodes"]] == [0, 1] and both["n"] == 2
@@ -156,3 +158,38 @@ def test_plan_counts_groups_plans_by_stage():
     lines = plan_counts(rows).splitlines()[2:]
     assert lines == ["| a->b | spatula -> rolling_pin | 2 | 0.700 |", "| a->b | spatula -> spatula | 1 | 0.100 |",
                      "| a->c | - | 1 | 0.500 |"]
+
+
+def test_compare_pairs_runs_by_configuration(tmp_path, capsys):
+    """evaluation.compare: the paired mean and its standard error over common indices, per stage,
+    and clear errors for files that are not runs or runs of other configurations."""
+    from diffskill_ros.evaluation.compare import compare, main as compare_main
+
+    def run(nis, stages, start=0):
+        return {"episodes": [{"index": start + i, "stage": s, "normalized_improvement": v, "success": v >= 0.88,
+                              "plan": {"skills": ["spatula", "rolling_pin"]}, "ni_after_skill": [v / 2, v]}
+                             for i, (v, s) in enumerate(zip(nis, stages))]}
+    st = ["x->flat", "x->flat", "x->ball", "x->ball"]
+    a, b = run([0.5, 0.6, 0.7, 0.2], st), run([0.9, 0.2, 0.1], st[1:], start=1)  # b lacks index 0
+    r = compare(a, b)
+    d = np.array([0.9 - 0.6, 0.2 - 0.7, 0.1 - 0.2])
+    assert r["n"] == 3 and r["diff_mean"] == pytest.approx(d.mean())
+    assert r["diff_se"] == pytest.approx(d.std(ddof=1) / np.sqrt(3))
+    assert r["by_stage"]["x->ball"]["n"] == 2 and r["by_stage"]["x->flat"]["diff_mean"] == pytest.approx(0.3)
+    assert r["b_success"] == 1 and r["a_success"] == 0
+    with pytest.raises(ValueError, match="stage"):
+        compare(a, run([0.1], ["x->ball"]))
+    with pytest.raises(ValueError, match="no configuration"):
+        compare(a, run([0.1], ["x->flat"], start=9))
+    pa, pb = tmp_path / "a.json", tmp_path / "b.json"
+    pa.write_text(json.dumps(a))
+    pb.write_text(json.dumps(b))
+    assert compare_main([str(pa), str(pb), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["diff_mean"] == pytest.approx(d.mean())
+    assert compare_main([str(pa), str(pb)]) == 0
+    assert "0.45 / 0.90" in capsys.readouterr().out  # B's NI after each skill, config 1
+    pb.write_text('{"task": ')
+    assert compare_main([str(pa), str(pb)]) == 2 and "not readable" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        compare_main(["--help"])
+    assert e.value.code == 0

@@ -44,12 +44,20 @@ class Episode:
     wall_s: float
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def skill_end_ni(self) -> list[float]:
+        """Normalized improvement where each skill ends (the frame before its tool reset), then at the end."""
+        ends = [i - 1 for i in range(1, len(self.frames)) if self.frames[i].kind == "reset_tools"]
+        out = [self.ni[k] for k in ends if k in self.ni]
+        if not ends or ends[-1] != len(self.frames) - 1:
+            out.append(self.final_ni)
+        return out
+
     def summary(self) -> dict[str, Any]:
         """JSON-ready per-configuration row."""
         return {"index": self.index, "stage": self.stage, "method": self.method, "normalized_improvement": self.final_ni,
                 "success": self.success, "steps": sum(f.kind in ("act", "zero") for f in self.frames),
-                "plan": self.plan, "ni_curve": {str(k): v for k, v in sorted(self.ni.items())}, "wall_s": self.wall_s,
-                **self.extra}
+                "plan": self.plan, "ni_curve": {str(k): v for k, v in sorted(self.ni.items())},
+                "ni_after_skill": self.skill_end_ni(), "wall_s": self.wall_s, **self.extra}
 
 
 def ni_frames(frames: list[Frame], every: int) -> list[int]:
