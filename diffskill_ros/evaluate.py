@@ -161,8 +161,8 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
         if cfg.video:
             write_video(media / f"config_{i}.mp4", ep, cfg.fps)
         rows.append(ep.summary())
-        atomic_write_bytes(row_path, lambda f: f.write(json.dumps({"fingerprint": fingerprint, "configuration": conf_sha, "row": rows[-1]},
-                                                                  default=json_default).encode()))
+        saved = {"fingerprint": fingerprint, "configuration": conf_sha, "row": rows[-1]}
+        atomic_write_bytes(row_path, lambda f: f.write(json.dumps(saved, default=json_default).encode()))
         log(f"{cfg.task} {cfg.method} config {i} ({conf.stage}): NI {ep.final_ni:.3f}"
             f"{' success' if ep.success else ''}, plan {(ep.plan or {}).get('skills')}, {ep.wall_s:.1f} s")
     meta = {"config": dataclasses.asdict(cfg), "models": str(cfg.models_dir()), "media": str(media)}

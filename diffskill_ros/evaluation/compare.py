@@ -43,7 +43,8 @@ def compare(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
         each row {'index', 'stage', 'a', 'b', 'diff', 'a_plan', 'b_plan', 'a_after_skill', 'b_after_skill'}.
 
     Raises:
-        ValueError: no configuration index in common.
+        ValueError: no configuration index in common, or one index with different stages in A and B
+            (runs of different generator versions).
     """
     ea = {int(e["index"]): e for e in a["episodes"]}
     eb = {int(e["index"]): e for e in b["episodes"]}
@@ -96,7 +97,8 @@ def render(result: dict[str, Any], a_name: str = "A", b_name: str = "B") -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m diffskill_ros.evaluation.compare", description=__doc__.split("\n\n")[1],
+    ap = argparse.ArgumentParser(prog="python -m diffskill_ros.evaluation.compare",
+                                 description=__doc__.split("\n\n")[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("a", help="baseline run: an evaluate JSON (<out>/<task>_<method>.json)")
     ap.add_argument("b", help="the run compared with it")
