@@ -29,7 +29,6 @@ the gripper as its two finger boxes), and at most ``profile.max_particles`` part
 
 from __future__ import annotations
 
-import hashlib
 import math
 import zlib
 from dataclasses import dataclass, field
@@ -110,18 +109,13 @@ class Configuration:
 
     def content_sha256(self) -> str:
         """SHA-256 (16 hex) of what an episode or a demo sees of this configuration: the init and
-        goal particles (float32, shapes included), the tools' start overrides (float64) and the
-        stage. Generator parameters that leave these alone leave it alone."""
-        h = hashlib.sha256()
-        for a in (self.init_particles, self.goal_particles):
-            a = np.ascontiguousarray(a, np.float32)
-            h.update(repr(a.shape).encode())
-            h.update(a.tobytes())
-        for k in sorted(self.tool_overrides):
-            h.update(k.encode())
-            h.update(np.ascontiguousarray(self.tool_overrides[k], np.float64).tobytes())
-        h.update(str(self.stage).encode())
-        return h.hexdigest()[:16]
+        goal particles, the tools' start overrides and the stage (``data.trajectory.content_digest``
+        of them). Generator parameters that leave these alone leave it alone."""
+        from diffskill_ros.data.trajectory import content_digest
+        arrays = {"init": self.init_particles, "goal": self.goal_particles,
+                  "stage": np.frombuffer(str(self.stage).encode(), np.uint8),
+                  **{f"tool/{k}": np.asarray(v, np.float64) for k, v in self.tool_overrides.items()}}
+        return content_digest(arrays)[:16]
 
 
 # ----------------------------------------------------------------------------- public API
