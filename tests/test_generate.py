@@ -277,3 +277,23 @@ def test_reuse_by_configuration_content_survives_a_generator_change(tmp_path):
     for i in range(6):
         a, c = make_configuration(wide, "train", i), make_configuration(narrow, "train", i)
         assert (a.content_sha256() == c.content_sha256()) == a.stage.startswith("spatula_sphere")
+
+
+def test_stages_choose_the_configurations_and_a_bad_stage_leaves_no_directory(tmp_path, capsys):
+    from diffskill_ros.generate import plan_jobs
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import indices_with_stages
+    jobs = plan_jobs("LiftSpread", 2, ["rolling_pin"], str(tmp_path), indices=[7, 11])
+    assert [(j.index, j.skill) for j in jobs] == [(7, "rolling_pin"), (11, "rolling_pin")]
+    lines = []
+    s = generate("Lift", 2, tmp_path / "ds", skills=["spatula"], workers=0, profile="tiny", iterations=1,
+                 progress=False, horizon=H, log=lines.append, start=3, stages=["spatula_sphere->board_sphere"])
+    assert s["done"] == 2 and sorted(p.name for p in (tmp_path / "ds").glob("*.npz")) == [
+        "train_00003_spatula.npz", "train_00004_spatula.npz"]  # Lift has one stage: every index matches
+    assert any("configurations 3..4" in ln for ln in lines)
+    ls = load_task("LiftSpread")
+    assert indices_with_stages(ls, "train", ["board_sphere->flat_box"], 2)[0] > 0  # LiftSpread's do skip
+    bad = tmp_path / "bad"
+    assert cli_main(["--task", "Lift", "--configs", "1", "--profile", "tiny", "--out", str(bad),
+                     "--stages", "board_sphere->flat_box"]) == 2
+    assert "no configuration has stage" in capsys.readouterr().err and not bad.exists()

@@ -170,3 +170,23 @@ def test_liftspread_board_inits_have_their_own_x_range():
             assert np.array_equal(a.goal_particles, b.goal_particles)  # goals keep board_sphere_x
     assert board_inits >= 3
     assert {make_configuration(wide, "test", k).stage for k in range(8)} == {"spatula_sphere->flat_box"}
+
+
+def test_indices_with_stages_select_configurations_by_stage():
+    from diffskill_ros.tasks.generators import indices_with_stages, split_stages, stage_matches
+    ls = load_task("LiftSpread")
+    assert set(split_stages(ls, "test")) == {"spatula_sphere->flat_box"}
+    assert stage_matches("board_sphere->flat_box", "board_sphere") and stage_matches("a->b", "a->b")
+    assert not stage_matches("board_sphere->flat_box", "board_sphere->board_sphere")
+    pin = indices_with_stages(ls, "train", ["board_sphere->flat_box"], 5, start=3)
+    assert len(pin) == 5 and pin == sorted(pin) and pin[0] >= 3
+    assert all(make_configuration(ls, "train", i).stage == "board_sphere->flat_box" for i in pin)
+    # every configuration in between has another stage: the first five from index 3, none skipped
+    skipped = set(range(3, pin[-1] + 1)) - set(pin)
+    assert skipped and all(make_configuration(ls, "train", i).stage != "board_sphere->flat_box" for i in skipped)
+    spat = indices_with_stages(ls, "train", ["spatula_sphere"], 4)
+    assert {make_configuration(ls, "train", i).stage.split("->")[0] for i in spat} == {"spatula_sphere"}
+    with pytest.raises(ValueError, match="no configuration has stage"):
+        indices_with_stages(ls, "train", ["flat_box->board_sphere"], 1)
+    with pytest.raises(ValueError, match="only"):
+        indices_with_stages(ls, "test", ["spatula_sphere"], 3, start=49)

@@ -40,15 +40,19 @@ def default_skills(task_name: str) -> list[str]:
 def plan_jobs(task: str, configs: int, skills: Sequence[str], out: str, profile: str = "cpu", preset: str = "fast",
               iterations: int | None = None, split: str = "train", seed: int = 0, start: int = 0,
               torch_threads: int | None = 1, progress: bool = False, horizon: int | None = None,
-              skill_iterations: Mapping[str, int] | None = None) -> list[Job]:
+              skill_iterations: Mapping[str, int] | None = None,
+              indices: Sequence[int] | None = None) -> list[Job]:
     """All jobs of a dataset, configuration-major (config 0 every skill, then config 1, ...).
 
     ``skill_iterations`` (skill -> Adam iterations) overrides ``iterations`` for those skills.
+    ``indices`` (the configurations, e.g. from ``tasks.generators.indices_with_stages``) replaces
+    ``start .. start + configs - 1``.
     """
     per = dict(skill_iterations or {})
+    idx = list(range(start, start + configs)) if indices is None else [int(i) for i in indices]
     return [Job(task, split, i, seed, s, profile, preset, per.get(s, iterations), str(out), torch_threads, progress,
                 horizon)
-            for i in range(start, start + configs) for s in skills]
+            for i in idx for s in skills]
 
 
 def _exit_with_parent(parent: int, period: float = 1.0) -> None:  # pragma: no cover - runs in workers
@@ -120,7 +124,7 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
              split: str = "train", seed: int = 0, start: int = 0, ray_address: str | None = None,
              progress: bool = True, log: Callable[[str], None] | None = None, horizon: int | None = None,
              torch_threads: int | None = 1, skill_iterations: Mapping[str, int] | None = None,
-             reuse: Sequence[str | os.PathLike] = ()) -> dict:
+             reuse: Sequence[str | os.PathLike] = (), stages: Sequence[str] | None = None) -> dict:
     """Generate (or resume) a demonstration dataset.
 
     Args:
@@ -143,6 +147,10 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
             session 7); part of the dataset's config hash.
         reuse: dataset directories whose demos of the same jobs (same settings) are copied
             instead of recomputed (:mod:`diffskill_ros.generate.reuse`).
+        stages: only configurations of these stages ('board_sphere->flat_box', or an init kind
+            alone): ``configs`` then counts the matching ones from ``start`` on
+            (``tasks.generators.indices_with_stages``). Demos of one skill on the stages it serves,
+            e.g. LiftSpread's rolling pin from a sphere on the board to a flat goal.
 
     Returns:
         {'out', 'total', 'skipped', 'reused', 'done', 'failed', 'errors', 'wall_s'}.
@@ -160,6 +168,13 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     unknown = sorted(set(skill_iterations or {}) - set(known))
     if unknown:
         raise ValueError(f"skill_iterations names skills {unknown} that {task} does not have ({known})")
+    # Before the manifest: a bad --stages leaves no directory behind.
+    indices = None
+    if stages:
+        from diffskill_ros.tasks import load_task
+        from diffskill_ros.tasks.generators import indices_with_stages
+        indices = indices_with_stages(load_task(task), split, stages, configs, start, seed, profile)
+        log(f"stages {list(stages)}: configurations {indices[0]}..{indices[-1]} of {split} ({len(indices)})")
     chash = config_hash(task, profile, preset, iterations, horizon, skill_iterations)
     Manifest.open(out, task=task, generator_version=GENERATOR_VERSION, sim_profile=profile, config_hash=chash)
     scan = reconcile(out)
@@ -172,7 +187,7 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     in_process = ray_address is None and workers <= 0
     jobs_all = plan_jobs(task, configs, skills, out, profile, preset, iterations, split, seed, start,
                          torch_threads=torch_threads, progress=progress and in_process, horizon=horizon,
-                         skill_iterations=skill_iterations)
+                         skill_iterations=skill_iterations, indices=indices)
     todo = [j for j in jobs_all if not manifest.is_finished(out, j.filename)]
     skipped = len(jobs_all) - len(todo)
     if skipped:

@@ -36,6 +36,10 @@ def _gen_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=None, help="action steps per demo (default: the task's, 50)")
     p.add_argument("--split", default="train", choices=["train", "val", "test"], help="configuration split")
     p.add_argument("--start", type=int, default=0, help="first configuration index")
+    p.add_argument("--stages", nargs="+", default=None, metavar="STAGE",
+                   help="only configurations of these stages ('INIT->GOAL', e.g. 'board_sphere->flat_box', or an "
+                        "init kind alone); --configs then counts the matching ones from --start on "
+                        "(default: every configuration)")
     p.add_argument("--seed", type=int, default=0, help="configuration seed")
     p.add_argument("--ray-address", default=None, metavar="ADDR",
                    help="run the jobs on this Ray cluster (e.g. 127.0.0.1:6379) instead of the local pool")
@@ -90,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = generate(a.task, a.configs, out, skills=skills, workers=a.workers, profile=a.profile,
                            preset=a.preset, iterations=a.iters, split=a.split, seed=a.seed, start=a.start,
                            ray_address=a.ray_address, progress=not a.no_progress,
-                           horizon=a.horizon, skill_iterations=skill_iters or None, reuse=a.reuse)
+                           horizon=a.horizon, skill_iterations=skill_iters or None, reuse=a.reuse,
+                           stages=a.stages)
     except (ValueError, FileNotFoundError) as e:
         print(str(e), file=sys.stderr)
         return 2

@@ -180,6 +180,47 @@ def make_configuration(task: TaskConfig, split: str, index: int, seed: int = 0,
                        f"last problems: {problems}")
 
 
+def split_stages(task: TaskConfig, split: str) -> list[str]:
+    """The stages (``'<init kind>-><goal kind>'``) that ``split``'s configurations are drawn from."""
+    p = _params(task)
+    if split not in SPLIT_IDS:
+        raise ValueError(f"unknown split {split!r}; splits: {SPLITS}")
+    return [f"{a}{STAGE_SEP}{b}" for a, b in p["pairs"][split]]
+
+
+def stage_matches(stage: str, pattern: str) -> bool:
+    """Whether ``stage`` is ``pattern``, or starts at it when ``pattern`` is an init kind alone."""
+    return stage == pattern or (STAGE_SEP not in pattern and initial_stage(stage) == pattern)
+
+
+def indices_with_stages(task: TaskConfig, split: str, stages, n: int, start: int = 0, seed: int = 0,
+                        profile: str | SimProfile = "cpu") -> list[int]:
+    """The first ``n`` indices from ``start`` of ``split`` whose configuration's stage matches one of
+    ``stages`` (:func:`stage_matches`; e.g. ``['board_sphere->flat_box']`` or ``['spatula_sphere']``).
+
+    Each candidate configuration is generated to read its stage (~5 ms each for LiftSpread).
+
+    Raises:
+        ValueError: a pattern matches none of the split's stages, or the split ends before ``n``.
+    """
+    stages = list(stages)
+    known = split_stages(task, split)
+    bad = [s for s in stages if not any(stage_matches(k, s) for k in known)]
+    if bad:
+        raise ValueError(f"{task.name} {split}: no configuration has stage {bad}; its stages: {known} "
+                         f"(or an init kind alone)")
+    out: list[int] = []
+    for i in range(int(start), split_size(task, split)):
+        if len(out) >= n:
+            break
+        if any(stage_matches(make_configuration(task, split, i, seed, profile).stage, s) for s in stages):
+            out.append(i)
+    if len(out) < n:
+        raise ValueError(f"{task.name} {split}: only {len(out)} configurations from index {start} have stage "
+                         f"{stages}; asked for {n}")
+    return out
+
+
 def eval_configurations(task: TaskConfig, n: int | None = None, seed: int = 0,
                         profile: str | SimProfile = "cpu") -> list[Configuration]:
     """The first ``n`` configurations of the fixed test split (all of it if ``n`` is None)."""
