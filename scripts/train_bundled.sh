@@ -14,7 +14,11 @@
 # "rolling_pin=80": per-skill trajectory-optimiser iterations, default none), REUSE (dataset
 # directories whose demos of the same jobs and settings are copied instead of recomputed),
 # SKILL_BY_STAGE (train on one skill's demos per initial stage; default for CutRearrange the
-# original's rule "uncut=knife cut=gripper one_moved=gripper", none for the other tasks).
+# original's rule "uncut=knife cut=gripper one_moved=gripper", none for the other tasks),
+# EXTRA_DEMOS (more demos of one skill on the stage it serves, after the first CONFIGS
+# configurations: "SKILL:STAGE:N ...", e.g. "rolling_pin:board_sphere->flat_box:36
+# spatula:spatula_sphere:24" makes the rolling pin's demos on the next 36 configurations from a
+# sphere on the board to a flat goal and the spatula's on the next 24 that start on the spatula).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -52,6 +56,14 @@ PY
     # 1. demos: every single-tool skill of the task on CONFIGS training configurations
     python -m diffskill_ros.generate --task "$task" --configs "$CONFIGS" --split train \
       --profile cpu --preset "$PRESET" --workers "$WORKERS" --out "$data" --no-progress "${GEN_ARGS[@]}"
+    # 1b. extra demos of one skill on the configurations of one stage (generate --stages)
+    read -r -a EXTRA <<< "${EXTRA_DEMOS:-}"
+    for item in "${EXTRA[@]}"; do
+      IFS=: read -r skill stage n <<< "$item"
+      python -m diffskill_ros.generate --task "$task" --configs "$n" --start "$CONFIGS" --stages "$stage" \
+        --tools "$skill" --split train --profile cpu --preset "$PRESET" --workers "$WORKERS" --out "$data" \
+        --no-progress "${GEN_ARGS[@]}"
+    done
   fi
   # 2. training into one run directory: the VAE, then skills (policies, feasibility, reward), then BC.
   # Synthetic demos hold no particles, so no relabelled reward goals for them.
