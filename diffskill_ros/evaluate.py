@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "(same loss; slower on CPU)")
     ap.add_argument("--max-steps", type=int, default=e.max_steps, help=f"policy steps per skill ({e.max_steps})")
     ap.add_argument("--zero-steps", type=int, default=e.zero_steps, help=f"settling steps per skill ({e.zero_steps})")
+    ap.add_argument("--done-threshold", type=float, default=e.done_threshold,
+                    help=f"a skill ends early once its done probability is >= this ({e.done_threshold}, the "
+                         f"reference); above 1: never early, every skill runs --max-steps")
     ap.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (default 1)")
     ap.add_argument("--ni-every", type=int, default=d.ni_every, help="metric every n steps (default 10)")
     ap.add_argument("--no-figure", action="store_true", help="skip the plan figures")
@@ -81,7 +84,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         planner=PlannerConfig(horizon=a.horizon, n_seeds=a.seeds, iterations=a.iterations, lr=a.lr, dtype=a.dtype,
                               objective=a.objective, fused=not a.planner_autograd, rerank=a.rerank,
                               last_subgoal=a.last_subgoal),
-        executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps), threads=a.threads,
+        executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps, done_threshold=a.done_threshold), threads=a.threads,
         ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_preset=a.oracle_preset, oracle_iterations=a.oracle_iterations,
         rl_run=a.rl_run)
 

@@ -127,6 +127,14 @@ def test_executor_commands():
     with pytest.raises(ValueError, match="observation"):
         fresh.next(None)
     assert isinstance(Command("finished", -1, -1), Command)
+    # a threshold above 1: the done head never ends a skill, each runs max_steps
+    never = SkillExecutor(lambda tool, obs, goal: (np.zeros(4), 1.0), [1, 0], goals, 4,
+                          ExecutorConfig(max_steps=3, zero_steps=0, done_threshold=1.5))
+    while not never.finished:
+        never.next(torch.zeros((1, 4, 2, 2)) if never.needs_observation else None)
+    assert never.skill_steps == [3, 3]
+    with pytest.raises(ValueError, match="done_threshold"):
+        ExecutorConfig(done_threshold=0.0)
 
 
 def test_benches_smoke():

@@ -86,7 +86,10 @@ class ExecutorConfig:
         zero_steps: zero-action steps after each skill, with the tools back at their start poses,
             so the dough settles (reference 10).
         done_threshold: a skill ends early once its done probability rounds to 1, i.e. >= this;
-            never on its first step (0.5).
+            never on its first step (0.5, the reference). Above 1: never early, every skill runs
+            ``max_steps`` (the done head's labels mark the demo's best remaining frame, which for
+            LiftSpread's spatula is often the dough still held over the board, and the reset
+            after the skill drops it; docs/RESULTS.md, session 16).
     """
 
     max_steps: int = 50
@@ -94,8 +97,8 @@ class ExecutorConfig:
     done_threshold: float = 0.5
 
     def __post_init__(self) -> None:
-        if self.max_steps < 1 or self.zero_steps < 0 or not 0.0 < self.done_threshold <= 1.0:
-            raise ValueError(f"need max_steps >= 1, zero_steps >= 0, done_threshold in (0, 1]; got {self}")
+        if self.max_steps < 1 or self.zero_steps < 0 or not self.done_threshold > 0.0:
+            raise ValueError(f"need max_steps >= 1, zero_steps >= 0, done_threshold > 0; got {self}")
 
 
 def native_bf16() -> bool:
