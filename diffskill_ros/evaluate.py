@@ -84,7 +84,8 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         planner=PlannerConfig(horizon=a.horizon, n_seeds=a.seeds, iterations=a.iterations, lr=a.lr, dtype=a.dtype,
                               objective=a.objective, fused=not a.planner_autograd, rerank=a.rerank,
                               last_subgoal=a.last_subgoal),
-        executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps, done_threshold=a.done_threshold), threads=a.threads,
+        executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps, done_threshold=a.done_threshold),
+        threads=a.threads,
         ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_preset=a.oracle_preset, oracle_iterations=a.oracle_iterations,
         rl_run=a.rl_run)
 

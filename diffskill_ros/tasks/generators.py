@@ -182,10 +182,8 @@ def make_configuration(task: TaskConfig, split: str, index: int, seed: int = 0,
 
 def split_stages(task: TaskConfig, split: str) -> list[str]:
     """The stages (``'<init kind>-><goal kind>'``) that ``split``'s configurations are drawn from."""
-    p = _params(task)
-    if split not in SPLIT_IDS:
-        raise ValueError(f"unknown split {split!r}; splits: {SPLITS}")
-    return [f"{a}{STAGE_SEP}{b}" for a, b in p["pairs"][split]]
+    split_size(task, split)  # checks the split's name
+    return [f"{a}{STAGE_SEP}{b}" for a, b in _params(task)["pairs"][split]]
 
 
 def stage_matches(stage: str, pattern: str) -> bool:
