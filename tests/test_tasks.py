@@ -173,7 +173,7 @@ def test_liftspread_board_inits_have_their_own_x_range():
 
 
 def test_indices_with_stages_select_configurations_by_stage():
-    from diffskill_ros.tasks.generators import indices_with_stages, split_stages, stage_matches
+    from diffskill_ros.tasks.generators import indices_with_stages, initial_stage, split_stages, stage_matches
     ls = load_task("LiftSpread")
     assert set(split_stages(ls, "test")) == {"spatula_sphere->flat_box"}
     assert stage_matches("board_sphere->flat_box", "board_sphere") and stage_matches("a->b", "a->b")
@@ -185,7 +185,7 @@ def test_indices_with_stages_select_configurations_by_stage():
     skipped = set(range(3, pin[-1] + 1)) - set(pin)
     assert skipped and all(make_configuration(ls, "train", i).stage != "board_sphere->flat_box" for i in skipped)
     spat = indices_with_stages(ls, "train", ["spatula_sphere"], 4)
-    assert {make_configuration(ls, "train", i).stage.split("->")[0] for i in spat} == {"spatula_sphere"}
+    assert {initial_stage(make_configuration(ls, "train", i).stage) for i in spat} == {"spatula_sphere"}
     with pytest.raises(ValueError, match="no configuration has stage"):
         indices_with_stages(ls, "train", ["flat_box->board_sphere"], 1)
     with pytest.raises(ValueError, match="only"):
