@@ -68,8 +68,9 @@ def test_manifest_open_checks_settings(tmp_path):
     kw = dict(task="T", generator_version="1", sim_profile="cpu", config_hash="abc")
     Manifest.open(tmp_path, **kw)
     assert Manifest.open(tmp_path, **kw).task == "T"
-    with pytest.raises(ManifestMismatchError, match="config_hash"):
+    with pytest.raises(ManifestMismatchError, match="config_hash") as e:
         Manifest.open(tmp_path, **{**kw, "config_hash": "other"})
+    assert f"--reuse {tmp_path}" in str(e.value)  # the way out: a new dataset that copies valid demos
 
 
 def test_resume_logic(tmp_path):

@@ -141,7 +141,8 @@ class Manifest:
                     raise ManifestMismatchError(
                         f"{cls.path_in(directory)} was made with different settings "
                         + ", ".join(f"{k}: existing {a!r} vs requested {b!r}" for k, (a, b) in diff.items())
-                        + "; use another --out directory")
+                        + f"; use another --out directory (`generate --reuse {directory}` copies its demos"
+                        " whose inputs are unchanged, e.g. after a change to another split's generator)")
                 return m
             m = cls(task=task, generator_version=generator_version, sim_profile=sim_profile,
                     config_hash=config_hash)
