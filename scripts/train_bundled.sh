@@ -7,7 +7,8 @@
 #
 # Usage: bash scripts/train_bundled.sh [TASK ...]      (default: LiftSpread GatherTransport CutRearrange)
 # Knobs (environment): CONFIGS (demo configurations per task, default 200), WORKERS (generate
-# processes, default 2), PRESET (fast|reference, default fast), EPOCHS (train epochs per stage,
+# processes, default 2), PRESET (fast|reference, default fast), ITERS (trajectory-optimiser
+# iterations of every skill, default the preset's), EPOCHS (train epochs per stage,
 # default: TrainConfig's), EVAL_CONFIGS (test configurations, default 20), THREADS (torch, default 1),
 # VAE_THREADS (torch threads of the VAE stage, default THREADS), REWARD_RELABEL_P (share of reward
 # samples with relabelled goals, default 0.5; 0 = the reference's), SKILL_ITERS (e.g.
@@ -18,7 +19,8 @@
 # EXTRA_DEMOS (more demos of one skill on the stage it serves, after the first CONFIGS
 # configurations: "SKILL:STAGE:N ...", e.g. "rolling_pin:board_sphere->flat_box:36
 # spatula:spatula_sphere:24" makes the rolling pin's demos on the next 36 configurations from a
-# sphere on the board to a flat goal and the spatula's on the next 24 that start on the spatula).
+# sphere on the board to a flat goal and the spatula's on the next 24 that start on the spatula;
+# with CONFIGS=0 a dataset holds only these).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -35,7 +37,8 @@ THREADS=${THREADS:-1}
 VAE_THREADS=${VAE_THREADS:-$THREADS}
 REWARD_RELABEL_P=${REWARD_RELABEL_P:-0.5}
 GEN_ARGS=()
-[ -n "${SKILL_ITERS:-}" ] && read -r -a ITEMS <<< "$SKILL_ITERS" && GEN_ARGS=(--skill-iters "${ITEMS[@]}")
+[ -n "${ITERS:-}" ] && GEN_ARGS=(--iters "$ITERS")
+[ -n "${SKILL_ITERS:-}" ] && read -r -a ITEMS <<< "$SKILL_ITERS" && GEN_ARGS+=(--skill-iters "${ITEMS[@]}")
 [ -n "${REUSE:-}" ] && read -r -a DIRS <<< "$REUSE" && GEN_ARGS+=(--reuse "${DIRS[@]}")
 EPOCH_ARGS=()
 [ -n "${EPOCHS:-}" ] && EPOCH_ARGS=(--epochs "$EPOCHS")
@@ -54,8 +57,10 @@ make_synthetic_dataset(sys.argv[2], n_traj=40, T=10, tools=tuple(t.name for t in
 PY
   else
     # 1. demos: every single-tool skill of the task on CONFIGS training configurations
-    python -m diffskill_ros.generate --task "$task" --configs "$CONFIGS" --split train \
-      --profile cpu --preset "$PRESET" --workers "$WORKERS" --out "$data" --no-progress "${GEN_ARGS[@]}"
+    if [ "$CONFIGS" != "0" ]; then
+      python -m diffskill_ros.generate --task "$task" --configs "$CONFIGS" --split train \
+        --profile cpu --preset "$PRESET" --workers "$WORKERS" --out "$data" --no-progress "${GEN_ARGS[@]}"
+    fi
     # 1b. extra demos of one skill on the configurations of one stage (generate --stages)
     read -r -a EXTRA <<< "${EXTRA_DEMOS:-}"
     for item in "${EXTRA[@]}"; do
