@@ -1,0 +1,32 @@
+"""The committed bundles under models/<task>/ load whole, fit the size budget and match their task.
+
+They are what the README's demo, planner_node, policy_node and `evaluate` load by default, so a
+bundle replaced by hand (scripts/train_bundled.sh copies five files) must still be complete.
+"""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from diffskill_ros.models import load_skill_models
+from diffskill_ros.tasks import load_task
+
+ROOT = Path(__file__).resolve().parents[1]
+BUNDLED = ("LiftSpread", "GatherTransport", "CutRearrange")
+MAX_BYTES = 10 * 2**20  # issue 6: <= 10 MB per task
+
+
+@pytest.mark.parametrize("task", BUNDLED)
+def test_bundle_loads_whole_and_matches_its_task(task):
+    d = ROOT / "models" / task
+    size = sum(p.stat().st_size for p in d.glob("*.safetensors"))
+    assert 0 < size <= MAX_BYTES, f"{d}: {size} bytes of weights"
+    assert (d / "README.md").is_file(), f"{d}: no README with the commands that reproduce it"
+    models = load_skill_models(d, parts=("vae", "skills", "bc"))  # checks every file's SHA-256
+    cfg = load_task(task)
+    assert models.config.task == task
+    assert tuple(models.config.action_tools) == tuple(t.name for t in cfg.actuated_tools)
+    with torch.no_grad():
+        z = models.encode(torch.zeros(1, models.config.vae.in_channels, 64, 64))
+    assert z.shape == (1, models.config.vae.latent_dim) and torch.isfinite(z).all()
