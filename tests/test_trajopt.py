@@ -1,6 +1,7 @@
 """Trajectory optimiser on a tiny Lift scene: loss drops, the spatula carries the dough to the goal,
 masking, reset motion, oracle. One env for the module (its solver compiles once per process)."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -108,6 +109,25 @@ def test_reset_motion_returns_spatula(lift):
     assert 1 <= len(rm.frame_steps) <= 5 and rm.frame_steps[-1] == rm.n_steps - 1
     assert rm.rgb.shape[0] == rm.tool_states.shape[0] == len(rm.frame_steps)
     assert np.linalg.norm(env.tool_states()["spatula"].pos - start["spatula"].pos) < 5e-3
+
+
+def test_reset_motion_ends_at_a_diverging_step_and_keeps_what_came_before(lift):
+    """A real divergence (every particle's deformation gradient tripled: the stress is no longer
+    finite) on the first reset step: the motion ends there unconverged and flagged, and the env
+    keeps its last healthy state."""
+    task, env, conf = lift
+    env.reset(conf)
+    start = env.tool_states()
+    a = np.zeros(task.action_dim)
+    a[task.action_slices()["spatula"].start] = 1.0
+    for _ in range(3):
+        env.step(a)
+    state = env.get_state()
+    env.set_state(dataclasses.replace(state, F=3.0 * state.F))
+    rm = reset_motion(env, ["spatula"], start, max_frames=5)
+    assert rm.diverged and not rm.converged and rm.n_steps == 0 and rm.rgb.shape[0] == 0
+    assert rm.final_error > 5e-3
+    np.testing.assert_array_equal(env.particles(), state.x.astype(np.float32))  # nothing moved
 
 
 def test_oracle_all_tools(lift):

@@ -2,7 +2,10 @@
 
 A proportional controller drives the skill's tools back to their poses at the start of the skill,
 in the simulator (it may touch the dough), for at most 200 steps or until every error is below
-5e-3 (metres / radians), and the recorded motion is subsampled to at most 20 frames.
+5e-3 (metres / radians), and the recorded motion is subsampled to at most 20 frames. A step that
+diverges (a closed gripper dragging the dough back at full speed can exceed the MPM speed limit)
+ends the motion there, unconverged: the skill's own frames before it are sound and are what
+training uses, so one bad reset step must not throw the demonstration away.
 
 Control law, per action dimension with scale s (world units per step at action 1): the normalized
 action is ``clip(g * error, -1, 1)`` with gain g = 40 per metre for translations and the gripper
@@ -46,6 +49,8 @@ class ResetMotion:
         n_steps: controller steps run.
         converged: whether every error fell below the tolerance.
         final_error: largest remaining error (metres or radians).
+        diverged: whether a step raised ``SimulationDiverged`` (the motion ends before it; the env
+            is left as after the last healthy step).
     """
 
     rgb: np.ndarray
@@ -56,6 +61,7 @@ class ResetMotion:
     n_steps: int
     converged: bool
     final_error: float
+    diverged: bool = False
 
 
 def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -167,15 +173,21 @@ def reset_motion(env, tools: list[str], target: dict, max_steps: int = MAX_STEPS
     Returns:
         :class:`ResetMotion`.
     """
+    from diffskill_ros.sim.mpm import SimulationDiverged
+
     snaps, actions = [], []
-    converged = False
+    converged = diverged = False
     err = 0.0
     for _ in range(int(max_steps)):
         a, err = controller_action(env.task, tools, env.tool_states(), target)
         if err < tolerance:
             converged = True
             break
-        env.step(a)
+        try:
+            env.step(a)
+        except SimulationDiverged:
+            diverged = True
+            break
         actions.append(a.astype(np.float32))
         pos, quat = env.collider_poses()
         snaps.append((env.particles(), pos, quat, env.tool_state_array()))
@@ -197,4 +209,4 @@ def reset_motion(env, tools: list[str], target: dict, max_steps: int = MAX_STEPS
     A = env.action_dim
     return ResetMotion(rgb=rgb, depth=depth, tool_states=ts,
                        actions=np.asarray(actions, np.float32).reshape(-1, A), frame_steps=keep.astype(np.int64),
-                       n_steps=n, converged=bool(converged), final_error=float(err))
+                       n_steps=n, converged=bool(converged), final_error=float(err), diverged=diverged)
