@@ -74,7 +74,8 @@ def test_diffskill_episode_outputs(tiny_models, tmp_path):
     assert again["episodes"][0]["normalized_improvement"] == ep["normalized_improvement"], "not deterministic"
 
 
-@pytest.mark.parametrize("method", ["bc", "single_tool_b", "no_discrete_planning", "direct_execution_oracle"])
+@pytest.mark.parametrize("method", ["bc", "single_tool_b", "no_discrete_planning", "direct_execution_oracle",
+                                    "oracle_sequence_planning"])
 def test_baselines_and_ablations_run(tiny_models, tmp_path, method):
     doc = run_evaluation(tiny_config(tiny_models, tmp_path, method, figure=False, video=False), log=lambda s: None)
     ep = doc["episodes"][0]
@@ -83,6 +84,9 @@ def test_baselines_and_ablations_run(tiny_models, tmp_path, method):
         assert ep["plan"]["skills"] == ["spatula", "spatula"] and len(ep["plan"]["sequences"]) == 1
     if method == "direct_execution_oracle":
         assert ep["plan"]["skills"] == ["spatula", "rolling_pin"]  # the task's skill order
+    if method == "oracle_sequence_planning":  # that order, with planned subgoals
+        assert ep["plan"]["skills"] == ["spatula", "rolling_pin"] and len(ep["plan"]["sequences"]) == 1
+        assert ep["plan"]["planning_s_per_sequence"] > 0 and len(ep["plan"]["latents"]) == 2
     if method == "bc":
         assert ep["plan"]["skills"] == ["bc"] and 2 <= ep["steps"] <= 2 * 2 + 1
     assert "Ablations" in (tmp_path / "table.md").read_text() or method == "bc"

@@ -12,7 +12,7 @@ _PLANNER_DEFAULTS_BEFORE_THEY_EXISTED = {"objective": "product", "rerank": 0, "l
 
 MAIN_METHODS = ("diffskill", "trajopt_oracle", "bc", "sac", "td3")
 ABLATION_METHODS = ("single_tool_a", "single_tool_b", "no_discrete_planning", "direct_execution_random",
-                    "direct_execution_oracle")
+                    "direct_execution_oracle", "oracle_sequence_planning")
 METHODS = MAIN_METHODS + ABLATION_METHODS
 METHOD_NOTES = {
     "diffskill": "exhaustive K^H tool-sequence search + Adam subgoals, skill policies toward decoded subgoals",
@@ -26,6 +26,8 @@ METHOD_NOTES = {
     "direct_execution_random": "no subgoals: a random tool sequence, each skill toward the final goal",
     "direct_execution_oracle": "no subgoals: the task's skill order (YAML; the last skill repeated for further stages), "
                                "each skill toward the final goal",
+    "oracle_sequence_planning": "DiffSkill's subgoals for the task's skill order (as direct_execution_oracle), no "
+                                "sequence search: diffskill minus this is what the discrete search costs",
 }
 
 

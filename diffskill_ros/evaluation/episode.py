@@ -123,7 +123,7 @@ class EpisodeRunner:
             return (0,) * self.H
         if m == "single_tool_b":
             return (min(1, K - 1),) * self.H
-        if m == "direct_execution_oracle":
+        if m in ("direct_execution_oracle", "oracle_sequence_planning"):
             return oracle_sequence(self.task, self.names, self.H)
         rng = np.random.default_rng([self.cfg.seed, index, 7])
         return tuple(int(k) for k in rng.integers(0, K, self.H))
