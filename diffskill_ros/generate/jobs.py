@@ -220,7 +220,8 @@ def make_demo(job: Job, chash: str):
                "stage": conf.stage, "configuration_generator": conf.generator_version,
                "skill_config_hash": job_settings_hash(job), "demo_inputs_hash": demo_inputs_hash(job, conf),
                "settle_steps": cfg.settle_steps, "reset_steps": int(rm.n_steps),
-               "reset_converged": bool(rm.converged), "reset_diverged": bool(rm.diverged), "reset_frame_steps": rm.frame_steps.tolist(),
+               "reset_converged": bool(rm.converged), "reset_diverged": bool(rm.diverged),
+               "reset_frame_steps": rm.frame_steps.tolist(),
                "timings": {**{k: round(v, 3) for k, v in res.timings.items()}, "optimize_s": round(t_opt, 3),
                            "record_s": round(wall - t_opt, 3)}})
     return Trajectory(
