@@ -121,6 +121,23 @@ def test_dataset_load(tmp_path):
         lo, hi = ds.action_slices[TOOLS[ds.tool_id[i]]]
         a = ds.actions[ds.frames_of(np.array([i]), transitions_only=True)]
         assert np.all(a[:, :lo] == 0) and np.all(a[:, hi:] == 0)
+    for i, name in enumerate(ds.files):  # after-reset observation: the last reset-motion frame
+        tr = read_trajectory(tmp_path / name)
+        assert len(tr.reset_rgb) > 0 and not np.array_equal(tr.reset_rgb[-1], tr.rgb[-1])
+        np.testing.assert_array_equal(ds.after_rgb[i], tr.reset_rgb[-1])
+        np.testing.assert_array_equal(ds.after_depth[i], tr.reset_depth[-1])
+
+
+def test_after_reset_observation_falls_back_to_the_final_frame(tmp_path):
+    tr = make_synthetic_trajectory(TOOLS, "rolling_pin", 1, 4, seed=0, image_size=16, reset_frames=0)
+    tr2 = make_synthetic_trajectory(TOOLS, "spatula", 2, 4, seed=1, image_size=16, reset_frames=2)
+    Manifest.open(tmp_path, task="Synthetic", generator_version="g", sim_profile="s", config_hash="h")
+    for i, t in enumerate((tr, tr2)):
+        n = trajectory_filename("train", i, t.meta.skill)
+        record_trajectory(tmp_path, n, write_trajectory(tmp_path / n, t), t.meta, t.horizon)
+    ds = DemoDataset.load(tmp_path, val_fraction=0.0)
+    np.testing.assert_array_equal(ds.after_rgb[0], tr.rgb[-1])
+    np.testing.assert_array_equal(ds.after_rgb[1], tr2.reset_rgb[-1])
 
 
 def test_synthetic_dataset_is_deterministic(tmp_path):

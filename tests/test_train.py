@@ -71,6 +71,25 @@ def test_feasibility_sampling(buffer):
     assert np.isclose(w.sum(), 1.0) and np.isclose(w[:300].sum(), 0.5)
 
 
+def test_feasibility_sampling_after_reset_endpoints(buffer):
+    F = buffer.n_frames
+    fa = sample_feasibility_batch(buffer, np.array([0, 2]), np.array([0, 1, 2]), 300, 700, 0,
+                                  np.random.default_rng(1), after_reset_p=1.0)
+    # Every endpoint is the after-reset id (F + traj) of the pair's own trajectory for
+    # positives, of another trajectory for buffer negatives; first elements stay frames.
+    assert np.all(fa.frame_t < F) and np.all(fa.frame_g >= F)
+    np.testing.assert_array_equal(fa.frame_g[:300] - F, _traj_of(buffer, fa.frame_t[:300]))
+    assert np.all(fa.frame_g[300:] - F != _traj_of(buffer, fa.frame_t[300:]))
+    assert set(fa.frame_g[300:] - F) == {0, 1, 2}
+    fh = sample_feasibility_batch(buffer, np.array([0, 2]), np.array([0, 1, 2]), 2000, 2000, 0,
+                                  np.random.default_rng(2), after_reset_p=0.5)
+    for part in (fh.frame_g[:2000], fh.frame_g[2000:]):  # the same share in positives and negatives
+        assert 0.45 < (part >= F).mean() < 0.55
+    with pytest.raises(ValueError, match="after_reset_p"):
+        sample_feasibility_batch(buffer, np.array([0]), np.array([0, 1]), 4, 4, 0, np.random.default_rng(0),
+                                 after_reset_p=1.5)
+
+
 def _pca_latents(models, data, batch=512):
     """Stand-in for a well-trained VAE's cached latents: 8-d PCA of the frames, unit variance.
 

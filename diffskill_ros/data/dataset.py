@@ -60,6 +60,10 @@ class DemoDataset:
         horizon: int64 (N,) T_i.
         goal_rgb: uint8 (N, H, W, 3) goal observation per trajectory.
         goal_depth: float32 (N, H, W).
+        after_rgb: uint8 (N, H, W, 3) the observation after the skill's tool reset (the last
+            reset-motion frame; the final frame when the demo has no reset motion): what the
+            next skill of a plan starts from.
+        after_depth: float32 (N, H, W) its depth.
         action_mask: float32 (N, A).
         tool_id: int64 (N,) index into ``action_tools``; -1 for multi-tool skills ('all').
         metas: per-trajectory metadata.
@@ -84,6 +88,8 @@ class DemoDataset:
     horizon: np.ndarray
     goal_rgb: np.ndarray
     goal_depth: np.ndarray
+    after_rgb: np.ndarray
+    after_depth: np.ndarray
     action_mask: np.ndarray
     tool_id: np.ndarray
     metas: list[TrajectoryMeta]
@@ -184,6 +190,8 @@ class DemoDataset:
             start=start, horizon=horizon,
             goal_rgb=np.stack([tr.goal_rgb for tr in trajs]),
             goal_depth=np.stack([tr.goal_depth for tr in trajs]),
+            after_rgb=np.stack([tr.reset_rgb[-1] if len(tr.reset_rgb) else tr.rgb[-1] for tr in trajs]),
+            after_depth=np.stack([tr.reset_depth[-1] if len(tr.reset_depth) else tr.depth[-1] for tr in trajs]),
             action_mask=np.stack([tr.action_mask for tr in trajs]),
             tool_id=tool_id, metas=[tr.meta for tr in trajs], files=names,
             action_tools=tuple(first.action_tools),

@@ -28,6 +28,10 @@ class TrainConfig:
         n_buffer_neg: feasibility negatives from other trajectories per tool and step
             (reference script 2048; smaller default for CPU).
         n_random_neg: feasibility negatives from N(0, I) latent pairs per tool and step.
+        feas_after_reset_p: share of feasibility pair endpoints (positives and buffer negatives)
+            that are a demo's observation after its tool reset instead of one of its frames (not
+            in the reference; ``train.sampling.sample_feasibility_batch``). A plan's subgoal is
+            then judged by the state the next skill starts from. 0 = the reference's pairs.
         latent_noise: std of the N(0, std^2) noise on cached latents (0.01).
         goal_recon_p: probability that a policy's training goal is replaced by its VAE
             reconstruction decode(encode(goal)) (not in the reference). At planning time the
@@ -69,6 +73,7 @@ class TrainConfig:
     hindsight_p: float = 0.5
     n_buffer_neg: int = 256
     n_random_neg: int = 256
+    feas_after_reset_p: float = 0.0
     latent_noise: float = 0.01
     goal_recon_p: float = 0.0
     reward_relabel_p: float = 0.0
@@ -101,7 +106,7 @@ class TrainConfig:
             raise ValueError("reward_bank_pairs and reward_bank_val_pairs must be >= 0")
         if self.reward_relabel_p > 0 and self.reward_bank_pairs == 0:
             raise ValueError("reward_relabel_p > 0 needs reward_bank_pairs > 0")
-        for name in ("hindsight_p", "goal_recon_p", "reward_relabel_p"):
+        for name in ("hindsight_p", "goal_recon_p", "reward_relabel_p", "feas_after_reset_p"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.lr <= 0 or self.latent_noise < 0:

@@ -21,6 +21,7 @@ class PreparedData:
         norm: normalisation fitted on the training trajectories.
         obs: float16 (F, 4, H, W) normalised frames (converted to float32 per batch).
         goals: float16 (N, 4, H, W) normalised goal images.
+        after: float16 (N, 4, H, W) normalised after-reset observations (``DemoDataset.after_rgb``).
         actions: float32 (F, A).
         index: frame layout for the samplers.
         done_orig: float32 (F,) done label for the original goal.
@@ -31,6 +32,7 @@ class PreparedData:
     norm: Normalization
     obs: torch.Tensor
     goals: torch.Tensor
+    after: torch.Tensor
     actions: torch.Tensor
     index: FrameIndex
     done_orig: np.ndarray
@@ -44,8 +46,9 @@ class PreparedData:
                                  -ds.emd[train_frames])
         obs = torch.from_numpy(norm.rgbd_to_numpy(ds.rgb, ds.depth)).half()
         goals = torch.from_numpy(norm.rgbd_to_numpy(ds.goal_rgb, ds.goal_depth)).half()
+        after = torch.from_numpy(norm.rgbd_to_numpy(ds.after_rgb, ds.after_depth)).half()
         index = FrameIndex(start=ds.start, horizon=ds.horizon, emd=ds.emd)
-        return cls(ds=ds, norm=norm, obs=obs, goals=goals, actions=torch.from_numpy(ds.actions),
+        return cls(ds=ds, norm=norm, obs=obs, goals=goals, after=after, actions=torch.from_numpy(ds.actions),
                    index=index, done_orig=best_remaining_done(index),
                    reward_target=torch.from_numpy(norm.reward_to_normalized(-ds.emd).astype(np.float32)))
 

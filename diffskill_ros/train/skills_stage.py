@@ -38,6 +38,13 @@ def cache_latents(models: SkillModels, data: PreparedData, batch: int = 512) -> 
     return zf, zg
 
 
+@torch.no_grad()
+def encode_images(models: SkillModels, images: torch.Tensor, batch: int = 512) -> torch.Tensor:
+    """Mean latents (B, dimz) of normalised images (B, 4, H, W)."""
+    models.vae.eval()
+    return torch.cat([models.vae.encode(images[i: i + batch].float())[0] for i in range(0, images.shape[0], batch)])
+
+
 @dataclass
 class _Latents:
     frames: torch.Tensor
@@ -130,8 +137,11 @@ class _Sampler:
         return pb, policy_goals(self.data, pb, self.recon, use_recon)
 
     def feasibility(self, k: int, noisy: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """(z_t, z_g) of tool k's pairs; after-reset endpoints index the rows after the F frames
+        of ``lat.frames`` (``train_skills`` appends them when ``feas_after_reset_p`` > 0)."""
         fb = sample_feasibility_batch(self.data.index, self.tool_trajs[k], self.all_trajs, self.n,
-                                      self.cfg.n_buffer_neg, self.cfg.n_random_neg, self.rng)
+                                      self.cfg.n_buffer_neg, self.cfg.n_random_neg, self.rng,
+                                      self.cfg.feas_after_reset_p)
         zr = torch.randn((2, fb.n_random, self.lat.frames.shape[1]), generator=self.lat.gen)
         z_t = torch.cat([self.lat.get(fb.frame_t, noisy=noisy), zr[0]])
         z_g = torch.cat([self.lat.get(fb.frame_g, noisy=noisy), zr[1]])
@@ -207,8 +217,10 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
     torch.manual_seed(cfg.seed + 2)
     gen = torch.Generator().manual_seed(cfg.seed + 3)
     zf, zg = cache_latents(models, data)
-    lat = _Latents(zf, zg, cfg.latent_noise, gen)
     recon = _Reconstructions(reconstruct(models, zf), reconstruct(models, zg)) if cfg.goal_recon_p > 0 else None
+    if cfg.feas_after_reset_p > 0:  # after-reset endpoint ids are F + traj (train.sampling)
+        zf = torch.cat([zf, encode_images(models, data.after)])
+    lat = _Latents(zf, zg, cfg.latent_noise, gen)
     K = data.ds.n_tools
     train_s = _Sampler(data, cfg, "train", np.random.default_rng([cfg.seed, 3]), lat, cfg.batch_size, recon, bank)
     val_gen = torch.Generator().manual_seed(cfg.seed + 4)
