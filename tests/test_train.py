@@ -152,6 +152,21 @@ def test_trained_run_loads(tiny_run):
     assert doc["extra"]["train_config"]["w_feasibility"] == 10.0
 
 
+def test_mined_negatives_make_the_heads_harder_to_fool(tiny_run, tmp_path):
+    import shutil
+    root, cfg, m = tiny_run
+    shutil.copytree(root / "run", tmp_path / "run")
+    mined = dataclasses.replace(cfg, stage="skills", n_mined_neg=64, mined_steps=10)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("diffskill_ros.train.skills_stage.cache_latents", _pca_latents)
+        m2 = train_run(root / "data", tmp_path / "run", mined)
+    for tool in ("rolling_pin", "spatula"):
+        # The planner's optimiser (100 Adam steps from N(0, I)) finds less confidence after
+        # training against it, and the demos' transitions are still told apart.
+        assert m2[f"feas_mined/{tool}"] < m[f"feas_mined/{tool}"] - 0.1, (m2, m)
+        assert m2[f"feas_acc/{tool}"] > 0.7 and m2[f"feas_acc_pos/{tool}"] > 0.5, m2
+
+
 def test_skills_stage_continues_a_run_and_checks_data(tiny_run, tmp_path):
     root, cfg, _ = tiny_run
     with pytest.raises(CheckpointError, match="stage vae"):
@@ -162,10 +177,12 @@ def test_skills_stage_continues_a_run_and_checks_data(tiny_run, tmp_path):
         train_run(other, root / "run", dataclasses.replace(cfg, stage="skills"))
 
 
-def test_training_is_reproducible(tmp_path):
+@pytest.mark.parametrize("extra", [{}, {"n_mined_neg": 8, "mined_steps": 3, "feas_after_reset_p": 0.5}],
+                         ids=["reference", "mined+after_reset"])
+def test_training_is_reproducible(tmp_path, extra):
     make_synthetic_dataset(tmp_path / "d", n_traj=3, T=3, seed=0)
     cfg = TrainConfig(vae_epochs=1, skill_epochs=1, bc_epochs=1, batch_size=8, vae_batch_size=16, n_buffer_neg=16,
-                      n_random_neg=16, head_hidden=(32,), tensorboard=False, progress=False)
+                      n_random_neg=16, head_hidden=(32,), tensorboard=False, progress=False, **extra)
     a = train_run(tmp_path / "d", tmp_path / "a", cfg)
     b = train_run(tmp_path / "d", tmp_path / "b", cfg)
     keys = [k for k in a if isinstance(a[k], float) and not k.endswith(("_wall_s", "_per_s"))]
@@ -282,3 +299,34 @@ def test_reward_bank_distances_cache_and_relabelled_training(tmp_path):
         train_run(tmp_path / "old", tmp_path / "run_old", cfg)
     with pytest.raises(ValueError, match="reward_relabel_p"):
         TrainConfig(reward_relabel_p=2.0)
+
+
+class _BumpHead(torch.nn.Module):
+    """A feasibility head that is confident only near z_g = c (and ignores z_t)."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.c = torch.nn.Parameter(torch.as_tensor(c, dtype=torch.float32))
+
+    def logits(self, z_t, z_g):
+        return 4.0 - ((z_g - self.c) ** 2).sum(-1)
+
+
+def test_mined_negatives_find_where_the_head_is_confident():
+    from diffskill_ros.train.mined import mine_feasible_pairs
+    c = torch.tensor([1.5, -1.0, 0.5, 0.0])
+    head = _BumpHead(c)
+    z_start = torch.randn(5, 4, generator=torch.Generator().manual_seed(0))
+    gen = torch.Generator().manual_seed(1)
+    zt, zg = mine_feasible_pairs(head, z_start, 41, steps=60, lr=0.5, max_sq_norm=8.0, gen=gen)
+    assert zt.shape == zg.shape == (41, 4) and not zt.requires_grad
+    f0 = torch.sigmoid(head.logits(zt, torch.randn(41, 4, generator=gen))).mean()
+    f = torch.sigmoid(head.logits(zt, zg))
+    assert f.min() > 0.95 > f0, (f.min(), f0)  # the optimiser found the head's confident region
+    torch.testing.assert_close(zt[:20], z_start[torch.arange(20) % 5])  # first half: real starts, fixed
+    assert (zg.norm(dim=1) ** 2 <= 8.0 + 1e-4).all() and (zt.norm(dim=1) ** 2 <= 8.0 + 1e-4).all()
+    assert head.c.grad is None
+    # Outside the ball the optimiser stops at its boundary.
+    far = _BumpHead(torch.tensor([5.0, 0.0, 0.0, 0.0]))
+    _, zg = mine_feasible_pairs(far, z_start, 8, steps=80, lr=0.5, max_sq_norm=8.0, gen=gen)
+    torch.testing.assert_close(zg.norm(dim=1), torch.full((8,), 8.0 ** 0.5), atol=1e-3, rtol=0)

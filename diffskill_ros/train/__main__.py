@@ -47,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feas-after-reset-p", type=float, default=d.feas_after_reset_p,
                    help="share of feasibility pair endpoints that are a demo's observation after its tool "
                         f"reset, the state the next skill starts from (default {d.feas_after_reset_p}: frames only)")
+    p.add_argument("--n-mined-neg", type=int, default=d.n_mined_neg,
+                   help="feasibility negatives per tool and step found by the planner's optimiser against the "
+                        f"current head (default {d.n_mined_neg}: none)")
+    p.add_argument("--mined-steps", type=int, default=d.mined_steps,
+                   help=f"Adam steps per mined batch (default {d.mined_steps})")
     p.add_argument("--reward-relabel-p", type=float, default=d.reward_relabel_p,
                    help="fraction of reward samples whose goal is another demo's, with the Sinkhorn distance "
                         f"recomputed from stored particles (default {d.reward_relabel_p}: own goals only)")
@@ -84,7 +89,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         bc_epochs=ep(a.bc_epochs, d.bc_epochs), vae_batch_size=a.vae_batch_size, batch_size=a.batch_size, lr=a.lr,
         n_buffer_neg=a.n_buffer_neg, n_random_neg=a.n_random_neg, head_hidden=a.head_hidden,
         policy_strides=a.policy_strides, goal_recon_p=a.goal_recon_p,
-        reward_relabel_p=a.reward_relabel_p, feas_after_reset_p=a.feas_after_reset_p, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories,
+        reward_relabel_p=a.reward_relabel_p, feas_after_reset_p=a.feas_after_reset_p,
+        n_mined_neg=a.n_mined_neg, mined_steps=a.mined_steps, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories,
         skill_by_stage=tuple(a.skill_by_stage or ()), num_threads=a.threads,
         tensorboard=not a.no_tensorboard, progress=not a.no_progress)
 

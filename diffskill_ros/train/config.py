@@ -32,6 +32,11 @@ class TrainConfig:
             that are a demo's observation after its tool reset instead of one of its frames (not
             in the reference; ``train.sampling.sample_feasibility_batch``). A plan's subgoal is
             then judged by the state the next skill starts from. 0 = the reference's pairs.
+        n_mined_neg: feasibility negatives per tool and step mined by the planner's optimiser
+            (``train.mined``: Adam on the latents against the current head, from N(0, I), in the
+            planner's ball ``PlannerConfig.max_sq_norm``); not in the reference. 0 = none.
+        mined_steps: Adam steps per mined batch.
+        mined_lr: their step size (the planner's 0.5).
         latent_noise: std of the N(0, std^2) noise on cached latents (0.01).
         goal_recon_p: probability that a policy's training goal is replaced by its VAE
             reconstruction decode(encode(goal)) (not in the reference). At planning time the
@@ -74,6 +79,9 @@ class TrainConfig:
     n_buffer_neg: int = 256
     n_random_neg: int = 256
     feas_after_reset_p: float = 0.0
+    n_mined_neg: int = 0
+    mined_steps: int = 20
+    mined_lr: float = 0.5
     latent_noise: float = 0.01
     goal_recon_p: float = 0.0
     reward_relabel_p: float = 0.0
@@ -102,6 +110,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_buffer_neg < 0 or self.n_random_neg < 0 or self.n_buffer_neg + self.n_random_neg == 0:
             raise ValueError("need n_buffer_neg + n_random_neg > 0 (both >= 0)")
+        if self.n_mined_neg < 0 or self.mined_steps < 1 or self.mined_lr <= 0:
+            raise ValueError(f"need n_mined_neg >= 0, mined_steps >= 1, mined_lr > 0; got "
+                             f"{self.n_mined_neg}, {self.mined_steps}, {self.mined_lr}")
         if self.reward_bank_pairs < 0 or self.reward_bank_val_pairs < 0:
             raise ValueError("reward_bank_pairs and reward_bank_val_pairs must be >= 0")
         if self.reward_relabel_p > 0 and self.reward_bank_pairs == 0:

@@ -18,8 +18,10 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from diffskill_ros.models.skill_set import SkillModels
+from diffskill_ros.planning.config import PlannerConfig
 from diffskill_ros.train.config import TrainConfig
 from diffskill_ros.train.logs import RunLogger
+from diffskill_ros.train.mined import mine_feasible_pairs
 from diffskill_ros.train.prepared import PreparedData
 from diffskill_ros.train.reward_bank import RewardBank, build_reward_bank
 from diffskill_ros.train.sampling import (
@@ -115,8 +117,10 @@ class _Sampler:
     """Draws the stage-2 batches of one split."""
 
     def __init__(self, data: PreparedData, cfg: TrainConfig, split: str, rng: np.random.Generator,
-                 lat: _Latents, n: int, recon: _Reconstructions | None = None, bank: RewardBank | None = None) -> None:
+                 lat: _Latents, n: int, recon: _Reconstructions | None = None, bank: RewardBank | None = None,
+                 n_mined: int = 0) -> None:
         self.data, self.cfg, self.rng, self.lat, self.n, self.recon = data, cfg, rng, lat, n, recon
+        self.n_mined = n_mined
         self.bank = bank
         # The bank's draws have their own stream, so runs with and without relabelling see the
         # same policy, feasibility and own-goal batches (only which reward samples are replaced differs).
@@ -124,8 +128,9 @@ class _Sampler:
         self.tool_trajs = [data.tool_trajs(k, split) for k in range(data.ds.n_tools)]
         self.all_trajs = data.split_trajs(split)
         nb, nr = cfg.n_buffer_neg, cfg.n_random_neg
-        self.weight = torch.from_numpy(feasibility_weights(n, nb, nr))
-        self.label = torch.cat([torch.ones(n), torch.zeros(nb + nr)])
+        # Mined pairs come last and count with the random ones (every negative weighs the same).
+        self.weight = torch.from_numpy(feasibility_weights(n, nb, nr + n_mined))
+        self.label = torch.cat([torch.ones(n), torch.zeros(nb + nr + n_mined)])
 
     def policy(self, k: int, hindsight_p: float | None = None) -> tuple[PolicyBatch, torch.Tensor]:
         """A policy batch of tool k and its goal images (reconstructed with goal_recon_p)."""
@@ -136,15 +141,23 @@ class _Sampler:
             use_recon = self.rng.random(self.n) < self.cfg.goal_recon_p
         return pb, policy_goals(self.data, pb, self.recon, use_recon)
 
-    def feasibility(self, k: int, noisy: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    def feasibility(self, k: int, noisy: bool = True, models: SkillModels | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(z_t, z_g) of tool k's pairs; after-reset endpoints index the rows after the F frames
-        of ``lat.frames`` (``train_skills`` appends them when ``feas_after_reset_p`` > 0)."""
+        of ``lat.frames`` (``train_skills`` appends them when ``feas_after_reset_p`` > 0). With
+        ``n_mined`` > 0, ``models``' head k is mined for that many more negatives (appended)."""
         fb = sample_feasibility_batch(self.data.index, self.tool_trajs[k], self.all_trajs, self.n,
                                       self.cfg.n_buffer_neg, self.cfg.n_random_neg, self.rng,
                                       self.cfg.feas_after_reset_p)
         zr = torch.randn((2, fb.n_random, self.lat.frames.shape[1]), generator=self.lat.gen)
         z_t = torch.cat([self.lat.get(fb.frame_t, noisy=noisy), zr[0]])
         z_g = torch.cat([self.lat.get(fb.frame_g, noisy=noisy), zr[1]])
+        if self.n_mined:
+            if models is None:
+                raise ValueError("mined negatives need the models")
+            zm_t, zm_g = mine_feasible_pairs(models.feasibility[k], z_t[: self.n], self.n_mined, self.cfg.mined_steps,
+                                             self.cfg.mined_lr, PlannerConfig().max_sq_norm, self.lat.gen)
+            z_t, z_g = torch.cat([z_t, zm_t]), torch.cat([z_g, zm_g])
         return z_t, z_g
 
     def reward(self, noisy: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -222,7 +235,8 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
         zf = torch.cat([zf, encode_images(models, data.after)])
     lat = _Latents(zf, zg, cfg.latent_noise, gen)
     K = data.ds.n_tools
-    train_s = _Sampler(data, cfg, "train", np.random.default_rng([cfg.seed, 3]), lat, cfg.batch_size, recon, bank)
+    train_s = _Sampler(data, cfg, "train", np.random.default_rng([cfg.seed, 3]), lat, cfg.batch_size, recon, bank,
+                       n_mined=cfg.n_mined_neg)
     val_gen = torch.Generator().manual_seed(cfg.seed + 4)
     val_lat = _Latents(zf, zg, 0.0, val_gen)
     # With relabelling on, the reward head is also selected on relabelled held-out pairs.
@@ -248,7 +262,8 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
         bar = tqdm(range(steps), desc=f"skills {epoch + 1}/{cfg.skill_epochs}", disable=not cfg.progress, leave=False)
         for _ in bar:
             batches = {**{f"pol{k}": train_s.policy(k) for k in range(K)},
-                       **{f"feas{k}": train_s.feasibility(k) for k in range(K)}, "reward": train_s.reward()}
+                       **{f"feas{k}": train_s.feasibility(k, models=models) for k in range(K)},
+                       "reward": train_s.reward()}
             losses = _step_losses(models, data, train_s, batches, cfg)
             total = _total(losses, cfg)
             opt.zero_grad(set_to_none=True)
@@ -322,6 +337,10 @@ def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg:
         out[f"feas_acc_pos/{names[k]}"] = acc_pos
         out[f"feas_acc_buffer_neg/{names[k]}"] = acc_buf
         out[f"feas_acc_random_neg/{names[k]}"] = acc_rand
+        # How far the planner's optimiser can push this head away from the demos (lower = harder to fool).
+        zm_t, zm_g = mine_feasible_pairs(models.feasibility[k], z_t[:n], 256, 100, 0.5, PlannerConfig().max_sq_norm,
+                                         torch.Generator().manual_seed(cfg.seed + 6))
+        out[f"feas_mined/{names[k]}"] = float(models.feasibility[k](zm_t, zm_g).mean())
     trajs = data.split_trajs("val")
     frames = data.ds.frames_of(trajs)
     z_t, z_g = noiseless.get(frames, noisy=False), noiseless.get(data.ds.traj_of_frame[frames], goals=True, noisy=False)
