@@ -90,6 +90,19 @@ def test_feasibility_sampling_after_reset_endpoints(buffer):
                                  after_reset_p=1.5)
 
 
+def test_cross_tool_negatives(buffer):
+    from diffskill_ros.train.sampling import sample_cross_tool_negatives
+    F = buffer.n_frames
+    ft, fg = sample_cross_tool_negatives(buffer, np.array([1, 2]), 2000, np.random.default_rng(3), after_reset_p=0.3)
+    tr = _traj_of(buffer, ft)
+    assert set(tr) == {1, 2} and np.all(ft - buffer.start[tr] < buffer.horizon[tr])
+    after = fg >= F
+    assert 0.25 < after.mean() < 0.35 and np.all(fg[after] - F == tr[after])
+    # Frame endpoints: strictly later in the same trajectory (not staying put), the final frame included.
+    assert np.all(_traj_of(buffer, fg[~after]) == tr[~after]) and np.all(fg[~after] > ft[~after])
+    assert np.any(fg[~after] - buffer.start[tr[~after]] == buffer.horizon[tr[~after]])
+
+
 def _pca_latents(models, data, batch=512):
     """Stand-in for a well-trained VAE's cached latents: 8-d PCA of the frames, unit variance.
 
@@ -177,8 +190,9 @@ def test_skills_stage_continues_a_run_and_checks_data(tiny_run, tmp_path):
         train_run(other, root / "run", dataclasses.replace(cfg, stage="skills"))
 
 
-@pytest.mark.parametrize("extra", [{}, {"n_mined_neg": 8, "mined_steps": 3, "feas_after_reset_p": 0.5}],
-                         ids=["reference", "mined+after_reset"])
+@pytest.mark.parametrize("extra", [{}, {"n_mined_neg": 8, "mined_steps": 3, "feas_after_reset_p": 0.5,
+                                    "n_cross_tool_neg": 8}],
+                         ids=["reference", "mined+after_reset+cross_tool"])
 def test_training_is_reproducible(tmp_path, extra):
     make_synthetic_dataset(tmp_path / "d", n_traj=3, T=3, seed=0)
     cfg = TrainConfig(vae_epochs=1, skill_epochs=1, bc_epochs=1, batch_size=8, vae_batch_size=16, n_buffer_neg=16,

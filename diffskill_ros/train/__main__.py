@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feas-after-reset-p", type=float, default=d.feas_after_reset_p,
                    help="share of feasibility pair endpoints that are a demo's observation after its tool "
                         f"reset, the state the next skill starts from (default {d.feas_after_reset_p}: frames only)")
+    p.add_argument("--n-cross-tool-neg", type=int, default=d.n_cross_tool_neg,
+                   help="feasibility negatives per tool and step that are another tool's transitions, for tasks "
+                        f"whose tools have separate roles (default {d.n_cross_tool_neg}: none)")
     p.add_argument("--n-mined-neg", type=int, default=d.n_mined_neg,
                    help="feasibility negatives per tool and step found by the planner's optimiser against the "
                         f"current head (default {d.n_mined_neg}: none)")
@@ -90,7 +93,7 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         n_buffer_neg=a.n_buffer_neg, n_random_neg=a.n_random_neg, head_hidden=a.head_hidden,
         policy_strides=a.policy_strides, goal_recon_p=a.goal_recon_p,
         reward_relabel_p=a.reward_relabel_p, feas_after_reset_p=a.feas_after_reset_p,
-        n_mined_neg=a.n_mined_neg, mined_steps=a.mined_steps, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories,
+        n_cross_tool_neg=a.n_cross_tool_neg, n_mined_neg=a.n_mined_neg, mined_steps=a.mined_steps, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories,
         skill_by_stage=tuple(a.skill_by_stage or ()), num_threads=a.threads,
         tensorboard=not a.no_tensorboard, progress=not a.no_progress)
 

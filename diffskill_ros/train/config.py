@@ -32,6 +32,9 @@ class TrainConfig:
             that are a demo's observation after its tool reset instead of one of its frames (not
             in the reference; ``train.sampling.sample_feasibility_batch``). A plan's subgoal is
             then judged by the state the next skill starts from. 0 = the reference's pairs.
+        n_cross_tool_neg: feasibility negatives per tool and step that are another tool's
+            transitions (``train.sampling.sample_cross_tool_negatives``; not in the reference;
+            only for tasks whose tools have separate roles). 0 = none.
         n_mined_neg: feasibility negatives per tool and step mined by the planner's optimiser
             (``train.mined``: Adam on the latents against the current head, from N(0, I), in the
             planner's ball ``PlannerConfig.max_sq_norm``); not in the reference. 0 = none.
@@ -79,6 +82,7 @@ class TrainConfig:
     n_buffer_neg: int = 256
     n_random_neg: int = 256
     feas_after_reset_p: float = 0.0
+    n_cross_tool_neg: int = 0
     n_mined_neg: int = 0
     mined_steps: int = 20
     mined_lr: float = 0.5
@@ -110,6 +114,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_buffer_neg < 0 or self.n_random_neg < 0 or self.n_buffer_neg + self.n_random_neg == 0:
             raise ValueError("need n_buffer_neg + n_random_neg > 0 (both >= 0)")
+        if self.n_cross_tool_neg < 0:
+            raise ValueError(f"n_cross_tool_neg must be >= 0, got {self.n_cross_tool_neg}")
         if self.n_mined_neg < 0 or self.mined_steps < 1 or self.mined_lr <= 0:
             raise ValueError(f"need n_mined_neg >= 0, mined_steps >= 1, mined_lr > 0; got "
                              f"{self.n_mined_neg}, {self.mined_steps}, {self.mined_lr}")

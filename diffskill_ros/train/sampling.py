@@ -185,6 +185,28 @@ def sample_feasibility_batch(index: FrameIndex, pos_trajs: np.ndarray, neg_trajs
         n_random=n_random_neg)
 
 
+def sample_cross_tool_negatives(index: FrameIndex, other_trajs: np.ndarray, n: int, rng: np.random.Generator,
+                                after_reset_p: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Another tool's transitions, as negatives for tool k: (o_t, o_t'), t' ~ U{t+1..T} of one
+    trajectory of ``other_trajs`` (t' > t: staying put is feasible for any tool), the endpoint
+    the after-reset observation with probability ``after_reset_p``.
+
+    Not in the reference. It says "what the other tool does, this one cannot", which holds where
+    the tools have separate roles (GatherTransport: only the gripper gathers; CutRearrange: only
+    the knife cuts), not where they overlap.
+
+    Returns:
+        (frame_t (n,), frame_g (n,)) frame / after-reset ids, label 0.
+    """
+    tr, t = sample_transitions(index, other_trajs, n, rng)
+    T = index.horizon[tr]
+    t_g = t + 1 + np.floor(rng.random(n) * (T - t)).astype(np.int64)  # U{t+1, ..., T}
+    f_g = index.start[tr] + t_g
+    if after_reset_p > 0:
+        f_g = np.where(rng.random(n) < after_reset_p, after_reset_id(index, tr), f_g)
+    return index.start[tr] + t, f_g
+
+
 def feasibility_weights(n_pos: int, n_neg: int, n_rand: int) -> np.ndarray:
     """Balanced per-pair weights: 0.5 / n_pos per positive, 0.5 / (n_neg + n_rand) per negative.
 

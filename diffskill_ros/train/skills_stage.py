@@ -25,7 +25,8 @@ from diffskill_ros.train.mined import mine_feasible_pairs
 from diffskill_ros.train.prepared import PreparedData
 from diffskill_ros.train.reward_bank import RewardBank, build_reward_bank
 from diffskill_ros.train.sampling import (
-    TRAJ_GOAL, PolicyBatch, feasibility_weights, sample_feasibility_batch, sample_frames, sample_policy_batch,
+    TRAJ_GOAL, PolicyBatch, feasibility_weights, sample_cross_tool_negatives, sample_feasibility_batch, sample_frames,
+    sample_policy_batch,
 )
 
 _VAL_N = 512
@@ -127,10 +128,20 @@ class _Sampler:
         self.bank_rng = np.random.default_rng([cfg.seed, {"train": 0, "val": 1}.get(split, 2), 17])
         self.tool_trajs = [data.tool_trajs(k, split) for k in range(data.ds.n_tools)]
         self.all_trajs = data.split_trajs(split)
-        nb, nr = cfg.n_buffer_neg, cfg.n_random_neg
-        # Mined pairs come last and count with the random ones (every negative weighs the same).
-        self.weight = torch.from_numpy(feasibility_weights(n, nb, nr + n_mined))
-        self.label = torch.cat([torch.ones(n), torch.zeros(nb + nr + n_mined)])
+        nb, nr, nc = cfg.n_buffer_neg, cfg.n_random_neg, cfg.n_cross_tool_neg
+        tool_of = data.ds.tool_id
+        self.other_trajs = []  # per tool: single-tool demos of the other tools (val falls back to train)
+        for k in range(data.ds.n_tools):
+            other = self.all_trajs[(tool_of[self.all_trajs] >= 0) & (tool_of[self.all_trajs] != k)]
+            if other.size == 0:
+                other = data.ds.train_idx[(tool_of[data.ds.train_idx] >= 0) & (tool_of[data.ds.train_idx] != k)]
+            if nc and other.size == 0:
+                raise ValueError(f"n_cross_tool_neg > 0 needs demos of a tool other than "
+                                 f"{data.ds.action_tools[k]!r}")
+            self.other_trajs.append(other)
+        # Order: positives, buffer negatives, random, cross-tool, mined; every negative weighs the same.
+        self.weight = torch.from_numpy(feasibility_weights(n, nb, nr + nc + n_mined))
+        self.label = torch.cat([torch.ones(n), torch.zeros(nb + nr + nc + n_mined)])
 
     def policy(self, k: int, hindsight_p: float | None = None) -> tuple[PolicyBatch, torch.Tensor]:
         """A policy batch of tool k and its goal images (reconstructed with goal_recon_p)."""
@@ -152,6 +163,11 @@ class _Sampler:
         zr = torch.randn((2, fb.n_random, self.lat.frames.shape[1]), generator=self.lat.gen)
         z_t = torch.cat([self.lat.get(fb.frame_t, noisy=noisy), zr[0]])
         z_g = torch.cat([self.lat.get(fb.frame_g, noisy=noisy), zr[1]])
+        if self.cfg.n_cross_tool_neg:
+            ct, cg = sample_cross_tool_negatives(self.data.index, self.other_trajs[k], self.cfg.n_cross_tool_neg,
+                                                 self.rng, self.cfg.feas_after_reset_p)
+            z_t = torch.cat([z_t, self.lat.get(ct, noisy=noisy)])
+            z_g = torch.cat([z_g, self.lat.get(cg, noisy=noisy)])
         if self.n_mined:
             if models is None:
                 raise ValueError("mined negatives need the models")
@@ -331,7 +347,10 @@ def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg:
         n, nb = _VAL_N, cfg.n_buffer_neg
         acc_pos = float((p[:n] > 0.5).float().mean())
         acc_buf = float((p[n: n + nb] < 0.5).float().mean()) if nb else float("nan")
-        acc_rand = float((p[n + nb:] < 0.5).float().mean()) if cfg.n_random_neg else float("nan")
+        nr, nc = cfg.n_random_neg, cfg.n_cross_tool_neg
+        acc_rand = float((p[n + nb: n + nb + nr] < 0.5).float().mean()) if nr else float("nan")
+        if nc:
+            out[f"feas_acc_cross_tool_neg/{names[k]}"] = float((p[n + nb + nr:] < 0.5).float().mean())
         acc_neg = float((p[n:] < 0.5).float().mean())
         out[f"feas_acc/{names[k]}"] = 0.5 * (acc_pos + acc_neg)
         out[f"feas_acc_pos/{names[k]}"] = acc_pos
