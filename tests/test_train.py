@@ -93,14 +93,22 @@ def test_feasibility_sampling_after_reset_endpoints(buffer):
 def test_cross_tool_negatives(buffer):
     from diffskill_ros.train.sampling import sample_cross_tool_negatives
     F = buffer.n_frames
-    ft, fg = sample_cross_tool_negatives(buffer, np.array([1, 2]), 2000, np.random.default_rng(3), after_reset_p=0.3)
-    tr = _traj_of(buffer, ft)
-    assert set(tr) == {1, 2} and np.all(ft - buffer.start[tr] < buffer.horizon[tr])
-    after = fg >= F
-    assert 0.25 < after.mean() < 0.35 and np.all(fg[after] - F == tr[after])
-    # Frame endpoints: strictly later in the same trajectory (not staying put), the final frame included.
-    assert np.all(_traj_of(buffer, fg[~after]) == tr[~after]) and np.all(fg[~after] > ft[~after])
-    assert np.any(fg[~after] - buffer.start[tr[~after]] == buffer.horizon[tr[~after]])
+    ft, fg = sample_cross_tool_negatives(buffer, np.array([1, 2]), np.array([0]), 4000, np.random.default_rng(3),
+                                         after_reset_p=0.3)
+    assert ft.shape == fg.shape == (4000,) and np.all(ft < F)
+    a_t, a_g, b_t, b_g = ft[:2000], fg[:2000], ft[2000:], fg[2000:]
+    # Other tools' transitions: a transition of trajectory 1 or 2, the endpoint strictly later in it.
+    tr = _traj_of(buffer, a_t)
+    assert set(tr) == {1, 2} and np.all(a_t - buffer.start[tr] < buffer.horizon[tr])
+    after = a_g >= F
+    assert 0.25 < after.mean() < 0.35 and np.all(a_g[after] - F == tr[after])
+    assert np.all(_traj_of(buffer, a_g[~after]) == tr[~after]) and np.all(a_g[~after] > a_t[~after])
+    assert np.any(a_g[~after] - buffer.start[tr[~after]] == buffer.horizon[tr[~after]])
+    # Own results from the other tools' starts: o_0 of trajectory 1 or 2 -> a later frame of trajectory 0.
+    assert set(b_t) == {buffer.start[1], buffer.start[2]}
+    after = b_g >= F
+    assert np.all(b_g[after] == F + 0)
+    assert set(b_g[~after]) == {1, 2, 3, 4}
 
 
 def _pca_latents(models, data, batch=512):

@@ -185,26 +185,38 @@ def sample_feasibility_batch(index: FrameIndex, pos_trajs: np.ndarray, neg_trajs
         n_random=n_random_neg)
 
 
-def sample_cross_tool_negatives(index: FrameIndex, other_trajs: np.ndarray, n: int, rng: np.random.Generator,
-                                after_reset_p: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Another tool's transitions, as negatives for tool k: (o_t, o_t'), t' ~ U{t+1..T} of one
-    trajectory of ``other_trajs`` (t' > t: staying put is feasible for any tool), the endpoint
-    the after-reset observation with probability ``after_reset_p``.
+def sample_cross_tool_negatives(index: FrameIndex, other_trajs: np.ndarray, own_trajs: np.ndarray, n: int,
+                                rng: np.random.Generator, after_reset_p: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Negatives for tool k from the other tools' demos (not in the reference), half of each kind:
 
-    Not in the reference. It says "what the other tool does, this one cannot", which holds where
-    the tools have separate roles (GatherTransport: only the gripper gathers; CutRearrange: only
-    the knife cuts), not where they overlap.
+    - another tool's transitions: (o_t, o_t') of one trajectory of ``other_trajs``, t' ~ U{t+1..T}
+      (t' > t: staying put is feasible for any tool);
+    - tool k's results from another tool's start: (o_0 of an ``other_trajs`` demo, o_t' of an
+      ``own_trajs`` demo, t' ~ U{1..T}).
+
+    Each endpoint is the after-reset observation with probability ``after_reset_p``. Together they
+    say "where another tool's demos start, this tool does nothing useful, and what the other tool
+    does, this one cannot", which holds where each tool serves its own stages (GatherTransport
+    trained with ``skill_by_stage`` scatter=gripper, gathered=spatula; CutRearrange: only the knife
+    cuts), not where the tools' roles overlap.
 
     Returns:
         (frame_t (n,), frame_g (n,)) frame / after-reset ids, label 0.
     """
-    tr, t = sample_transitions(index, other_trajs, n, rng)
+    na = n - n // 2
+    tr, t = sample_transitions(index, other_trajs, na, rng)
     T = index.horizon[tr]
-    t_g = t + 1 + np.floor(rng.random(n) * (T - t)).astype(np.int64)  # U{t+1, ..., T}
-    f_g = index.start[tr] + t_g
+    t_g = t + 1 + np.floor(rng.random(na) * (T - t)).astype(np.int64)  # U{t+1, ..., T}
+    f_t_a, f_g_a, g_tr_a = index.start[tr] + t, index.start[tr] + t_g, tr
+    start_tr = other_trajs[rng.integers(0, other_trajs.size, n // 2)]
+    own, _ = sample_transitions(index, own_trajs, n // 2, rng)
+    t_own = 1 + np.floor(rng.random(n // 2) * index.horizon[own]).astype(np.int64)  # U{1, ..., T}
+    f_t = np.concatenate([f_t_a, index.start[start_tr]])
+    f_g = np.concatenate([f_g_a, index.start[own] + t_own])
+    g_tr = np.concatenate([g_tr_a, own])
     if after_reset_p > 0:
-        f_g = np.where(rng.random(n) < after_reset_p, after_reset_id(index, tr), f_g)
-    return index.start[tr] + t, f_g
+        f_g = np.where(rng.random(n) < after_reset_p, after_reset_id(index, g_tr), f_g)
+    return f_t, f_g
 
 
 def feasibility_weights(n_pos: int, n_neg: int, n_rand: int) -> np.ndarray:

@@ -164,8 +164,8 @@ class _Sampler:
         z_t = torch.cat([self.lat.get(fb.frame_t, noisy=noisy), zr[0]])
         z_g = torch.cat([self.lat.get(fb.frame_g, noisy=noisy), zr[1]])
         if self.cfg.n_cross_tool_neg:
-            ct, cg = sample_cross_tool_negatives(self.data.index, self.other_trajs[k], self.cfg.n_cross_tool_neg,
-                                                 self.rng, self.cfg.feas_after_reset_p)
+            ct, cg = sample_cross_tool_negatives(self.data.index, self.other_trajs[k], self.tool_trajs[k],
+                                                 self.cfg.n_cross_tool_neg, self.rng, self.cfg.feas_after_reset_p)
             z_t = torch.cat([z_t, self.lat.get(ct, noisy=noisy)])
             z_g = torch.cat([z_g, self.lat.get(cg, noisy=noisy)])
         if self.n_mined:
