@@ -48,8 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--lr", type=float, default=p.lr, help=f"planner Adam lr ({p.lr})")
     ap.add_argument("--horizon", type=int, default=p.horizon, help="skills per plan (0 = the task's num_stages)")
     ap.add_argument("--dtype", default=p.dtype, choices=("auto", "float32", "bfloat16"), help="planner precision")
-    ap.add_argument("--objective", default=p.objective, choices=("product", "log"),
-                    help="planner loss: the reference's product, or its log (gradients where a feasibility is ~0)")
+    ap.add_argument("--objective", default="auto", choices=("product", "log", "auto"),
+                    help="planner loss: the reference's product, or its log (gradients where a feasibility is ~0); "
+                         "default auto: the models' planner.json, else product")
     ap.add_argument("--rerank", type=int, default=p.rerank,
                     help="re-score each sequence's best M seeds at the latents of their decoded subgoal images "
                          "and choose by that (0 = off, the reference)")

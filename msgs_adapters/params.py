@@ -55,8 +55,9 @@ def _coerce(name: str, value: Any, default: Any) -> Any:
     return value
 
 
-def parameters_to_dataclass(cls: type, values: Mapping[str, Any], prefix: str = "") -> Any:
-    """Build ``cls`` from {dotted name: value} (missing names keep their defaults).
+def parameters_to_dataclass(cls: type, values: Mapping[str, Any], prefix: str = "", _base: Any = None) -> Any:
+    """Build ``cls`` from {dotted name: value} (missing names keep their defaults, including a
+    nested field's own default instance, e.g. ``PlannerConfig(objective="auto")``).
 
     Raises:
         AdapterError: a value of the wrong type.
@@ -65,11 +66,13 @@ def parameters_to_dataclass(cls: type, values: Mapping[str, Any], prefix: str = 
     kw: dict[str, Any] = {}
     for f, _hint in _fields(cls):
         name = f"{prefix}{f.name}"
-        default = _default(f)
+        default = getattr(_base, f.name) if _base is not None else _default(f)
         if dataclasses.is_dataclass(default):
-            kw[f.name] = parameters_to_dataclass(type(default), values, name + ".")
+            kw[f.name] = parameters_to_dataclass(type(default), values, name + ".", default)
         elif name in values:
             kw[f.name] = _coerce(name, values[name], default)
+        elif _base is not None:
+            kw[f.name] = default
     return cls(**kw)
 
 

@@ -17,7 +17,7 @@ from std_msgs.msg import Header, String
 from std_srvs.srv import Trigger
 
 import msgs_adapters as ma
-from diffskill_ros.planning import PlannerConfig
+from diffskill_ros.planning import PlannerConfig, resolve_for_run
 from msgs_adapters.params import declare_dataclass
 
 COLOR = "camera/camera/color/image_raw"
@@ -37,7 +37,7 @@ class PlannerNodeConfig:
         threads: torch CPU threads (plans depend on it).
         sensor_qos: 'sensor_data' (best effort, the contract) or 'reliable' (lockstep runs).
         camera_frame: frame id of the subgoal images.
-        planner: planner settings.
+        planner: planner settings (objective 'auto': the models' ``planner.json``, else product).
     """
 
     task: str = "LiftSpread"
@@ -46,7 +46,7 @@ class PlannerNodeConfig:
     threads: int = 1
     sensor_qos: str = "sensor_data"
     camera_frame: str = "camera_color_optical_frame"
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(objective="auto"))
 
 
 class PlannerNode(Node):
@@ -66,7 +66,8 @@ class PlannerNode(Node):
         task = load_task(cfg.task)
         run = cfg.models or str(Path(__file__).resolve().parents[1] / "models" / cfg.task)
         self.models = load_skill_models(run)
-        self.planner_cfg = dataclasses.replace(cfg.planner, horizon=cfg.planner.horizon or task.num_stages)
+        self.planner_cfg = dataclasses.replace(resolve_for_run(cfg.planner, run),
+                                               horizon=cfg.planner.horizon or task.num_stages)
         self.images: dict[str, tuple[int, object]] = {}  # topic -> (stamp ns, array)
         self.plans, self.planned_goal = 0, None
         sensor = qos_profile_sensor_data if cfg.sensor_qos == "sensor_data" else QoSProfile(depth=10)
@@ -80,7 +81,8 @@ class PlannerNode(Node):
                              for i in range(1, H + 1)]
         self.create_service(Trigger, "planner/plan", self.plan_callback)
         self.get_logger().info(f"planner_node ready: {cfg.task}, {self.models.config.n_tools} tools, H {H}, "
-                               f"{self.planner_cfg.n_seeds} seeds x {self.planner_cfg.iterations} iterations")
+                               f"{self.planner_cfg.n_seeds} seeds x {self.planner_cfg.iterations} iterations, "
+                               f"objective {self.planner_cfg.objective}")
 
     def image_callback(self, topic: str, msg: Image) -> None:
         """Keep the latest image per topic; maybe plan for a new goal."""

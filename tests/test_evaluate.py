@@ -1,5 +1,6 @@
 """Evaluation harness end to end on the tiny sim profile with tiny models trained on synthetic demos."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -151,6 +152,21 @@ def test_fingerprint_follows_the_weights_a_method_loads(tiny_models, tmp_path):
     ckpt["weights"]["skills"] = "1" * 64
     (models / "checkpoint.json").write_text(json.dumps(ckpt))
     assert ds.fingerprint() != before[0]
+
+
+def test_the_models_planner_json_sets_the_auto_objective(tiny_models, tmp_path):
+    import shutil
+    models = tmp_path / "models"
+    shutil.copytree(tiny_models, models)
+    auto = dataclasses.replace(tiny_config(models, tmp_path).planner, objective="auto")
+    plain = dataclasses.replace(tiny_config(models, tmp_path), planner=auto)
+    assert plain.planner.objective == "product"
+    (models / "planner.json").write_text('{"objective": "log"}')
+    bundled = dataclasses.replace(tiny_config(models, tmp_path), planner=auto)
+    assert bundled.planner.objective == "log" and bundled.fingerprint() != plain.fingerprint()
+    explicit = dataclasses.replace(tiny_config(models, tmp_path), planner=dataclasses.replace(auto, objective="product"))
+    assert explicit.planner.objective == "product" and explicit.fingerprint() == plain.fingerprint()
+    assert config_from_args(build_parser().parse_args(["--models", str(models)])).planner.objective == "log"
 
 
 def test_plan_counts_groups_plans_by_stage():

@@ -158,6 +158,32 @@ def test_configs_round_trip_through_parameter_names():
         parameters_to_dataclass(ExecutorConfig, {"max_steps": 0})
 
 
+def test_auto_objective_is_the_run_directorys_planner_json(tmp_path):
+    from dataclasses import dataclass, field
+
+    from diffskill_ros.planning import resolve_for_run, score_terms
+    from msgs_adapters.params import parameters_to_dataclass
+    auto = PlannerConfig(objective="auto")
+    assert resolve_for_run(auto, tmp_path).objective == "product"  # no planner.json: the reference
+    (tmp_path / "planner.json").write_text('{"objective": "log"}')
+    assert resolve_for_run(auto, tmp_path) == PlannerConfig(objective="log")
+    assert resolve_for_run(PlannerConfig(objective="product"), tmp_path).objective == "product"  # explicit wins
+    for bad, match in (('{"objective": "sum"}', "objective"), ('{"lr": 1}', "keys"), ("{oops", "JSON")):
+        (tmp_path / "planner.json").write_text(bad)
+        with pytest.raises(ValueError, match=match):
+            resolve_for_run(auto, tmp_path)
+    with pytest.raises(ValueError, match="resolved"):  # never planned with unresolved
+        score_terms(torch.ones(2, 2), torch.zeros(2), auto)
+
+    @dataclass(frozen=True)
+    class NodeCfg:
+        threads: int = 1
+        planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(objective="auto"))
+    # A nested default instance's own values survive parameters the user did not set.
+    got = parameters_to_dataclass(NodeCfg, {"planner.n_seeds": 5})
+    assert got.planner.objective == "auto" and got.planner.n_seeds == 5
+
+
 def test_log_objective_recovers_a_subgoal_whose_feasibility_starts_saturated_at_zero():
     """With the reference's product loss a seed whose first feasibility starts far below the floor
     gets (almost) no gradient toward it; the log objective climbs out and finds the plan."""

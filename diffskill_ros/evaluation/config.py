@@ -47,7 +47,8 @@ class EvalConfig:
         models: training run directory (default ``models/<task>`` of the repository).
         out: output directory (tables, figures, videos).
         through_ros: run each episode through sim_node + planner_node + policy_node in lockstep.
-        planner: planner settings (horizon 0 = the task's num_stages).
+        planner: planner settings (horizon 0 = the task's num_stages; 'auto' settings are resolved
+            against the models' run directory at construction).
         executor: skill execution settings.
         threads: torch CPU threads (planning results depend on it; both paths use the same).
         metric_seed: seed of the metric's fixed 500-particle subsamples.
@@ -97,6 +98,10 @@ class EvalConfig:
             raise ValueError(f"oracle_preset must be one of {list(PRESETS)}, got {self.oracle_preset!r}")
         if self.through_ros and self.method != "diffskill":
             raise ValueError("--through-ros runs the DiffSkill planner and policy nodes: method must be 'diffskill'")
+        # 'auto' planner settings become the models' own (planner.json) here, so episodes, their
+        # fingerprint and the ROS nodes' parameters all see concrete values.
+        from diffskill_ros.planning.config import resolve_for_run
+        object.__setattr__(self, "planner", resolve_for_run(self.planner, self.models_dir()))
 
     def indices(self) -> range:
         """Configuration indices this run covers."""

@@ -16,6 +16,7 @@ from diffskill_ros._lazy import lazy_attributes
 _WHERE = {
     "bench_planner": "bench", "bench_policy": "bench",
     "ExecutorConfig": "config", "PlannerConfig": "config", "resolve_dtype": "config",
+    "resolve_for_run": "config",
     "Command": "execute", "ExecutionTrace": "execute", "SkillExecutor": "execute", "execute_plan": "execute",
     "models_policy": "execute",
     "AdamResult": "planner", "adam_optimize": "planner", "project_ball": "planner",

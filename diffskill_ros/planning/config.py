@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import os
 from dataclasses import dataclass
+from pathlib import Path
+
+#: planner loss choices ('auto': the run directory's ``planner.json``, see :func:`resolve_for_run`).
+OBJECTIVES = ("product", "log", "auto")
+#: the file in a run directory naming the planner settings its models were validated with.
+PLANNER_JSON = "planner.json"
+#: the settings ``planner.json`` may name.
+BUNDLE_SETTINGS = ("objective",)
 
 
 @dataclass(frozen=True)
@@ -22,7 +33,10 @@ class PlannerConfig:
         feasibility_bonus: loss = -score - feasibility_bonus * sum_i f_i (0.01).
         objective: 'product' (the reference's loss above) or 'log' (-sum_i log f_i - reward_scale
             min(R, 0): the same maximiser, with gradients where a feasibility is near 0; see
-            :mod:`diffskill_ros.planning.search`). Selection uses the score either way.
+            :mod:`diffskill_ros.planning.search`). Selection uses the score either way. 'auto'
+            (the entry points' default: ``evaluate``, planner_node): the models' own setting,
+            ``planner.json`` in their run directory, else 'product'; :func:`resolve_for_run`
+            replaces it before planning.
         fused: in float32, compute the Adam steps' loss and gradient with
             :mod:`diffskill_ros.planning.fused` (chunked, no autograd; the same function, equal to
             autograd's up to float rounding) instead of autograd over the whole batch.
@@ -73,8 +87,34 @@ class PlannerConfig:
             raise ValueError(f"last_subgoal must be 'decoded' or 'goal', got {self.last_subgoal!r}")
         if self.rerank < 0:
             raise ValueError(f"rerank must be >= 0, got {self.rerank}")
-        if self.objective not in ("product", "log"):
-            raise ValueError(f"objective must be 'product' or 'log', got {self.objective!r}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+
+
+def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerConfig:
+    """``cfg`` with its 'auto' settings replaced by the run directory's ``planner.json``.
+
+    A bundle can name the planner settings it was validated with (``{"objective": "log"}``,
+    models/GatherTransport); settings the caller chose explicitly win. Without the file, 'auto'
+    means the reference's 'product'.
+
+    Raises:
+        ValueError: ``planner.json`` is not a JSON object of known settings with valid values.
+    """
+    if cfg.objective != "auto":
+        return cfg
+    path = Path(run_dir) / PLANNER_JSON
+    bundled: dict = {}
+    if path.is_file():
+        try:
+            bundled = json.loads(path.read_text())
+        except ValueError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+        if not isinstance(bundled, dict) or set(bundled) - set(BUNDLE_SETTINGS):
+            raise ValueError(f"{path}: must be a JSON object with keys among {BUNDLE_SETTINGS}, got {bundled!r}")
+        if bundled.get("objective", "product") not in ("product", "log"):
+            raise ValueError(f"{path}: objective must be 'product' or 'log', got {bundled['objective']!r}")
+    return dataclasses.replace(cfg, objective=bundled.get("objective", "product"))
 
 
 @dataclass(frozen=True)

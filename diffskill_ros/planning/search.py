@@ -115,6 +115,9 @@ class PlanResult:
 
 def score_terms(feas: torch.Tensor, reward: torch.Tensor, cfg: PlannerConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """(score (B,), loss (B,)) from feasibilities (B, H) and rewards (B,) (module docstring)."""
+    if cfg.objective == "auto":
+        raise ValueError("planner objective 'auto' must be resolved against the models' run directory first "
+                         "(diffskill_ros.planning.config.resolve_for_run)")
     r_term = cfg.reward_scale * reward.clamp(max=0.0)
     score = feas.clamp_min(cfg.feasibility_floor).prod(dim=-1) * torch.exp(r_term)
     if cfg.objective == "log":
