@@ -20,7 +20,10 @@
 # configurations: "SKILL:STAGE:N ...", e.g. "rolling_pin:board_sphere->flat_box:36
 # spatula:spatula_sphere:24" makes the rolling pin's demos on the next 36 configurations from a
 # sphere on the board to a flat goal and the spatula's on the next 24 that start on the spatula;
-# with CONFIGS=0 a dataset holds only these).
+# with CONFIGS=0 a dataset holds only these), SKILL_ARGS (more `train --stage skills` flags;
+# default for GatherTransport session 18's "--feas-after-reset-p 0.5 --n-cross-tool-neg 256",
+# none for the other tasks), PLANNER_OBJECTIVE (product|log: written to the bundle's planner.json,
+# which evaluate and planner_node follow; default log for GatherTransport, none otherwise).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -79,18 +82,33 @@ PY
   by_stage=${SKILL_BY_STAGE-}
   [ -z "${SKILL_BY_STAGE+x}" ] && [ "$task" = "CutRearrange" ] && [ "${SYNTHETIC:-0}" != "1" ] && \
     by_stage="uncut=knife cut=gripper one_moved=gripper"
+  # GatherTransport (session 18): the gripper's demos from the scatter, the spatula's from the
+  # gathered dough, feasibility endpoints after the tool reset, cross-tool negatives, the log planner
+  gt=0
+  [ "$task" = "GatherTransport" ] && [ "${SYNTHETIC:-0}" != "1" ] && gt=1
+  [ -z "${SKILL_BY_STAGE+x}" ] && [ "$gt" = "1" ] && by_stage="scatter=gripper gathered=spatula"
+  skill_args=${SKILL_ARGS-}
+  [ -z "${SKILL_ARGS+x}" ] && [ "$gt" = "1" ] && skill_args="--feas-after-reset-p 0.5 --n-cross-tool-neg 256"
+  objective=${PLANNER_OBJECTIVE-}
+  [ -z "${PLANNER_OBJECTIVE+x}" ] && [ "$gt" = "1" ] && objective=log
   STAGE_ARGS=()
   [ -n "$by_stage" ] && read -r -a ITEMS <<< "$by_stage" && STAGE_ARGS=(--skill-by-stage "${ITEMS[@]}")
+  SKILL_EXTRA=()
+  [ -n "$skill_args" ] && read -r -a SKILL_EXTRA <<< "$skill_args"
   python -m diffskill_ros.train --data "$data" --out "$run" --stage vae --threads "$VAE_THREADS" \
     --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
   python -m diffskill_ros.train --data "$data" --out "$run" --stage skills --threads "$THREADS" \
-    --reward-relabel-p "$relabel" --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
+    --reward-relabel-p "$relabel" --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}" \
+    "${SKILL_EXTRA[@]}"
   python -m diffskill_ros.train --data "$data" --out "$run" --stage bc --threads "$THREADS" \
     --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
   # 3. the bundled copy: weights + checkpoint.json (+ metrics for provenance)
   mkdir -p "models/$task"
+  rm -f "$run/planner.json" "models/$task/planner.json"
+  [ -n "$objective" ] && printf '{"objective": "%s"}\n' "$objective" > "$run/planner.json"
   cp "$run"/checkpoint.json "$run"/vae.safetensors "$run"/skills.safetensors "$run"/bc.safetensors \
      "$run"/metrics.json "models/$task/"
+  [ -f "$run/planner.json" ] && cp "$run/planner.json" "models/$task/"
   du -sh "models/$task"
   # 4. evaluation on the fixed test split with the bundled models
   python -m diffskill_ros.evaluate --task "$task" --method diffskill --configs "$EVAL_CONFIGS" \

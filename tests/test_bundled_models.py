@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from diffskill_ros.models import load_skill_models
+from diffskill_ros.planning.config import PlannerConfig, resolve_for_run
 from diffskill_ros.tasks import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,3 +31,6 @@ def test_bundle_loads_whole_and_matches_its_task(task):
     with torch.no_grad():
         z = models.encode(torch.zeros(1, models.config.vae.in_channels, 64, 64))
     assert z.shape == (1, models.config.vae.latent_dim) and torch.isfinite(z).all()
+    # The planner settings the bundle was validated with, if it names any, are valid.
+    resolved = resolve_for_run(PlannerConfig(objective="auto"), d)
+    assert resolved.objective in ("product", "log")
