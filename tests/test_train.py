@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from diffskill_ros.data import make_synthetic_dataset
+from diffskill_ros.data import DemoDataset, make_synthetic_dataset
 from diffskill_ros.models import CheckpointError, load_skill_models
 from diffskill_ros.train import TrainConfig, bench_train
 from diffskill_ros.train.__main__ import build_parser, config_from_args
 from diffskill_ros.train.logs import read_log
+from diffskill_ros.train.prepared import PreparedData
 from diffskill_ros.train.run import train_run
 from diffskill_ros.train.sampling import (
     TRAJ_GOAL, FrameIndex, best_remaining_done, feasibility_weights, sample_feasibility_batch, sample_policy_batch,
@@ -186,6 +187,27 @@ def test_mined_negatives_make_the_heads_harder_to_fool(tiny_run, tmp_path):
         # training against it, and the demos' transitions are still told apart.
         assert m2[f"feas_mined/{tool}"] < m[f"feas_mined/{tool}"] - 0.1, (m2, m)
         assert m2[f"feas_acc/{tool}"] > 0.7 and m2[f"feas_acc_pos/{tool}"] > 0.5, m2
+
+
+def test_feasibility_report(tiny_run, capsys):
+    from diffskill_ros.train.feasibility_report import feasibility_report, main
+    root, _, _ = tiny_run
+    rep = feasibility_report(root / "data", root / "run")
+    assert rep.tools == ("rolling_pin", "spatula") and rep.groups == ("rolling_pin", "spatula")
+    assert rep.mean.shape == (2, 2, 2, 2) and ((rep.mean >= 0) & (rep.mean <= 1)).all()
+    # One cell by hand: the spatula's head from the rolling-pin demos' starts to the spatula demos' after-reset frames.
+    ds = DemoDataset.load(root / "data")
+    models = load_skill_models(root / "run", parts=("vae", "skills"))
+    data = PreparedData.from_dataset(ds)
+    a, b = np.flatnonzero(ds.tool_id == 0), np.flatnonzero(ds.tool_id == 1)
+    with torch.no_grad():
+        za = models.vae.encode(data.frames(ds.start[a]))[0]
+        zb = models.vae.encode(data.after[torch.from_numpy(b)].float())[0]
+        want = models.feasibility_prob(1, za.repeat_interleave(b.size, 0), zb.repeat(a.size, 1)).mean()
+    assert abs(rep.mean[1, 0, 1, 1] - float(want)) < 1e-5
+    assert main(["--data", str(root / "data"), "--models", str(root / "run")]) == 0
+    assert "f_spatula(o_0 of row, endpoint of column)" in capsys.readouterr().out
+    assert main(["--data", str(root / "data"), "--models", str(root / "nope")]) == 2
 
 
 def test_skills_stage_continues_a_run_and_checks_data(tiny_run, tmp_path):
