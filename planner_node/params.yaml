@@ -15,3 +15,4 @@ planner_node:
       max_sq_norm: 8.0
       seed: 0
       dtype: auto
+      objective: auto       # auto = the models' planner.json (e.g. log for GatherTransport), else product
