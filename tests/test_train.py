@@ -205,6 +205,7 @@ def test_feasibility_report(tiny_run, capsys):
         zb = models.vae.encode(data.after[torch.from_numpy(b)].float())[0]
         want = models.feasibility_prob(1, za.repeat_interleave(b.size, 0), zb.repeat(a.size, 1)).mean()
     assert abs(rep.mean[1, 0, 1, 1] - float(want)) < 1e-5
+    assert rep.own.shape == (2, 2, 2) and ((rep.own >= 0) & (rep.own <= 1)).all()
     assert main(["--data", str(root / "data"), "--models", str(root / "run")]) == 0
     assert "f_spatula(o_0 of row, endpoint of column)" in capsys.readouterr().out
     assert main(["--data", str(root / "data"), "--models", str(root / "nope")]) == 2

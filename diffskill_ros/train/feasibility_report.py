@@ -39,22 +39,26 @@ class FeasibilityReport:
         counts: demos per group (G,).
         mean: float (K, G, G, 2): mean over all pairs (o_0 of a demo of group a, endpoint of a demo
             of group b) of f_k, endpoints in :data:`ENDPOINTS` order (own pairs included).
+        own: float (K, G, 2): the same over each demo's own pairs only (its o_0 and its endpoint),
+            which, unlike ``mean``, does not mix configurations whose goals lie elsewhere.
     """
 
     tools: tuple[str, ...]
     groups: tuple[str, ...]
     counts: tuple[int, ...]
     mean: np.ndarray
+    own: np.ndarray
 
     def markdown(self) -> str:
         """One table per head: rows = start group, columns = end group x endpoint kind."""
         out = []
-        cols = [f"{g} {e}" for g in self.groups for e in ENDPOINTS]
+        cols = [f"{g} {e}" for g in self.groups for e in ENDPOINTS] + [f"own {e}" for e in ENDPOINTS]
         for k, tool in enumerate(self.tools):
             out += [f"### f_{tool}(o_0 of row, endpoint of column)", "",
                     "| start \\ end | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
             for a, g in enumerate(self.groups):
                 cells = [f"{self.mean[k, a, b, e]:.3f}" for b in range(len(self.groups)) for e in range(2)]
+                cells += [f"{self.own[k, a, e]:.3f}" for e in range(2)]
                 out.append(f"| {g} ({self.counts[a]}) | " + " | ".join(cells) + " |")
             out.append("")
         return "\n".join(out)
@@ -62,7 +66,7 @@ class FeasibilityReport:
     def to_json(self) -> dict:
         """JSON-ready dict."""
         return {"tools": list(self.tools), "groups": list(self.groups), "counts": list(self.counts),
-                "endpoints": list(ENDPOINTS), "mean": self.mean.round(4).tolist()}
+                "endpoints": list(ENDPOINTS), "mean": self.mean.round(4).tolist(), "own": self.own.round(4).tolist()}
 
 
 @torch.no_grad()
@@ -89,15 +93,18 @@ def feasibility_report(data_dir: str | Path, run_dir: str | Path) -> Feasibility
     groups = tuple(dict.fromkeys(label))
     members = [np.flatnonzero(np.array(label) == g) for g in groups]
     K, G = len(names), len(groups)
-    mean = np.zeros((K, G, G, 2))
+    mean, own = np.zeros((K, G, G, 2)), np.zeros((K, G, 2))
     for k in range(K):
         for a, ia in enumerate(members):
+            t = torch.from_numpy(ia)
+            for e, ends in enumerate((final, after)):
+                own[k, a, e] = float(models.feasibility_prob(k, first[t], ends[t]).mean())
             for b, ib in enumerate(members):
                 za = first[torch.from_numpy(ia)].repeat_interleave(ib.size, 0)
                 for e, ends in enumerate((final, after)):
                     zb = ends[torch.from_numpy(ib)].repeat(ia.size, 1)
                     mean[k, a, b, e] = float(models.feasibility_prob(k, za, zb).mean())
-    return FeasibilityReport(tuple(names), groups, tuple(int(m.size) for m in members), mean)
+    return FeasibilityReport(tuple(names), groups, tuple(int(m.size) for m in members), mean, own)
 
 
 def main(argv: list[str] | None = None) -> int:
