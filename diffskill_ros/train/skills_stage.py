@@ -356,7 +356,8 @@ def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg:
         out[f"feas_acc_pos/{names[k]}"] = acc_pos
         out[f"feas_acc_buffer_neg/{names[k]}"] = acc_buf
         out[f"feas_acc_random_neg/{names[k]}"] = acc_rand
-        # How far the planner's optimiser can push this head away from the demos (lower = harder to fool).
+        # The head's mean at what the planner's optimiser finds in 100 steps: a ceiling, not an error
+        # rate (staying put, f(z, z), is feasible and found too), compared between runs.
         zm_t, zm_g = mine_feasible_pairs(models.feasibility[k], z_t[:n], 256, 100, 0.5, PlannerConfig().max_sq_norm,
                                          torch.Generator().manual_seed(cfg.seed + 6))
         out[f"feas_mined/{names[k]}"] = float(models.feasibility[k](zm_t, zm_g).mean())
