@@ -33,19 +33,15 @@ _VAL_N = 512
 
 
 @torch.no_grad()
-def cache_latents(models: SkillModels, data: PreparedData, batch: int = 512) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean latents of every frame (F, dimz) and goal image (N, dimz)."""
-    models.vae.eval()
-    zf = torch.cat([models.vae.encode(data.obs[i: i + batch].float())[0] for i in range(0, data.obs.shape[0], batch)])
-    zg = torch.cat([models.vae.encode(data.goals[i: i + batch].float())[0] for i in range(0, data.goals.shape[0], batch)])
-    return zf, zg
-
-
-@torch.no_grad()
 def encode_images(models: SkillModels, images: torch.Tensor, batch: int = 512) -> torch.Tensor:
     """Mean latents (B, dimz) of normalised images (B, 4, H, W)."""
     models.vae.eval()
     return torch.cat([models.vae.encode(images[i: i + batch].float())[0] for i in range(0, images.shape[0], batch)])
+
+
+def cache_latents(models: SkillModels, data: PreparedData, batch: int = 512) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean latents of every frame (F, dimz) and goal image (N, dimz)."""
+    return encode_images(models, data.obs, batch), encode_images(models, data.goals, batch)
 
 
 @dataclass
