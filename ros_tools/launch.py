@@ -177,11 +177,14 @@ class Launcher:
         self.sigint_timeout, self.sigterm_timeout = sigint_timeout, sigterm_timeout
         self.stop = threading.Event()
         self.signals = 0
+        self.first_signal: int | None = None  # the signal that stopped the stack, if one did
 
     def _on_signal(self, signum, _frame) -> None:
+        # No I/O here: the handler runs in the main thread between two of its bytecodes, possibly
+        # while it holds _print_lock inside _say, and taking the lock again would hang forever.
         self.signals += 1
         if not self.stop.is_set():
-            _say(f"[WARNING] [launch]: signal {signal.Signals(signum).name} received, shutting down")
+            self.first_signal = signum
         self.stop.set()
 
     def run(self) -> int:
@@ -207,6 +210,8 @@ class Launcher:
                 _report(c, False)
             if all(c.proc.poll() is not None for c in self.children):
                 break
+        if self.first_signal is not None:
+            _say(f"[WARNING] [launch]: signal {signal.Signals(self.first_signal).name} received, shutting down")
         self._shutdown()
         return status
 

@@ -75,6 +75,21 @@ def test_launch_stubborn_child_is_escalated(ros_domain, spawn, tmp_path):
     _assert_no_strays(_pids(launcher.text()))
 
 
+def test_signal_handler_does_no_io(monkeypatch):
+    """The handler may interrupt the main thread inside _say (holding its lock): printing there
+    deadlocked the launcher when a SIGTERM raced its "process started" line."""
+    import ros_tools.launch as launch
+
+    def no_io(*_a, **_k):
+        raise AssertionError("the signal handler printed")
+    monkeypatch.setattr(launch, "_say", no_io)
+    lau = launch.Launcher([], {})
+    with launch._print_lock:  # as if the main thread were printing when the signal came
+        lau._on_signal(signal.SIGTERM, None)
+        lau._on_signal(signal.SIGINT, None)
+    assert lau.stop.is_set() and lau.signals == 2 and lau.first_signal == signal.SIGTERM
+
+
 def test_launch_env_passthrough_and_print(tmp_path):
     code = "import os; print('VAR', os.environ.get('DUMMY_STACK_VAR'), os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE'), 'LD' if os.environ.get('LD_LIBRARY_PATH') else 'noLD')"
     stack = _stack(tmp_path, [{"name": "envdump", "cmd": [sys.executable, "-c", code], "required": True}])
