@@ -37,10 +37,9 @@ def mine_feasible_pairs(head: nn.Module, z_start: torch.Tensor, n: int, steps: i
     Returns:
         (z_t (n, D), z_g (n, D)), detached.
     """
-    if n <= 0:
-        d = z_start.shape[1]
-        return torch.zeros(0, d), torch.zeros(0, d)
     d = z_start.shape[1]
+    if n <= 0:
+        return torch.zeros(0, d), torch.zeros(0, d)
     n_fixed = n // 2
     project = lambda z: project_ball(z, max_sq_norm)  # noqa: E731
 
