@@ -115,10 +115,11 @@ def test_introspection_lists_and_echoes_the_sim(sim):
     out = run("diffskill_ros.topic", "list")
     missing = set(CONTRACT_TOPICS) - set(out.stdout.splitlines())
     assert not missing, out.stdout
-    out = run("diffskill_ros.topic", "echo", "/camera/camera/color/camera_info", "--once")
-    assert "distortion_model: plumb_bob" in out.stdout and f"width: {W}" in out.stdout
-    out = run("diffskill_ros.topic", "echo", "/goal/color/image_raw", "--once", "--no-arr")  # latched
-    assert "encoding: rgb8" in out.stdout
+    out = run("diffskill_ros.topic", "echo", "/camera/camera/color/camera_info", "--once", "--timeout", "45")
+    assert "distortion_model: plumb_bob" in out.stdout and f"width: {W}" in out.stdout, out.stdout + out.stderr
+    # latched; the echo's own timeout (below run's) keeps its stderr for the message if it fails
+    out = run("diffskill_ros.topic", "echo", "/goal/color/image_raw", "--once", "--no-arr", "--timeout", "45")
+    assert "encoding: rgb8" in out.stdout, out.stdout + out.stderr
     # A fresh process discovers each participant's endpoints separately: ask again (within a
     # deadline) until the graph it sees holds the sim's publisher.
     deadline = time.monotonic() + 60.0
