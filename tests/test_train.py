@@ -14,6 +14,7 @@ from diffskill_ros.train.__main__ import build_parser, config_from_args
 from diffskill_ros.train.logs import read_log
 from diffskill_ros.train.prepared import PreparedData
 from diffskill_ros.train.run import train_run
+from diffskill_ros.train.vae_stage import COLLAPSED_LATENT_STD
 from diffskill_ros.train.sampling import (
     TRAJ_GOAL, FrameIndex, best_remaining_done, feasibility_weights, sample_feasibility_batch, sample_policy_batch,
 )
@@ -237,10 +238,35 @@ def test_training_is_reproducible(tmp_path, extra):
     assert all(torch.equal(ta[k], tb[k]) for k in ta)
 
 
+def test_vae_beta_sets_the_latent_spread_and_a_continued_run_keeps_it(tmp_path, capsys):
+    make_synthetic_dataset(tmp_path / "d", n_traj=4, T=3, seed=0)
+    base = TrainConfig(stage="vae", vae_epochs=4, vae_batch_size=8, tensorboard=False, progress=False)
+    spread = {}
+    for beta in (0.001, 100.0):
+        m = train_run(tmp_path / "d", tmp_path / f"b{beta}", dataclasses.replace(base, vae_beta=beta))
+        spread[beta] = m["vae_latent_std_mean"]
+        assert 0 <= m["vae_latent_std_min"] <= m["vae_latent_std_mean"]
+        doc = json.loads((tmp_path / f"b{beta}" / "checkpoint.json").read_text())
+        assert doc["config"]["vae"]["beta"] == beta
+    # A strong KL pulls every latent onto the prior's mean, and training says so. (A few epochs on
+    # a tiny set leave even the weak KL's latents close together, so only the ratio is checked.)
+    assert spread[100.0] < COLLAPSED_LATENT_STD and spread[0.001] > 10 * spread[100.0], spread
+    assert "barely vary" in capsys.readouterr().out
+    # The skills stage, at the default beta, continues the beta-0.001 run (beta only shapes VAE training).
+    skills = TrainConfig(stage="skills", skill_epochs=1, batch_size=8, n_buffer_neg=8, n_random_neg=8,
+                         reward_bank_pairs=16, reward_bank_val_pairs=8, tensorboard=False, progress=False)
+    train_run(tmp_path / "d", tmp_path / "b0.001", skills)
+    doc = json.loads((tmp_path / "b0.001" / "checkpoint.json").read_text())
+    assert doc["config"]["vae"]["beta"] == 0.001 and "skills" in doc["weights"]
+    with pytest.raises(ValueError, match="vae_beta"):
+        TrainConfig(vae_beta=-1.0)
+
+
 def test_cli_parser():
     with pytest.raises(SystemExit) as e:
         build_parser().parse_args(["--help"])
     assert e.value.code == 0
+    assert config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--vae-beta", "0.1"])).vae_beta == 0.1
     cfg = config_from_args(build_parser().parse_args(
         ["--data", "d", "--out", "o", "--stage", "vae", "--epochs", "3", "--bc-epochs", "1", "--head-hidden", "1024,1024"]))
     assert (cfg.stage, cfg.vae_epochs, cfg.skill_epochs, cfg.bc_epochs, cfg.head_hidden) == ("vae", 3, 3, 1, (1024, 1024))

@@ -21,6 +21,9 @@ class TrainConfig:
         skill_epochs: stage-2 epochs; one epoch = (training transitions per tool / batch_size) steps.
         bc_epochs: BC epochs; one epoch = (all training transitions / batch_size) steps.
         vae_batch_size: VAE batch.
+        vae_beta: the VAE's KL weight (reference 1). Lower it where the dough is a small part of
+            the image: at 1, CutRearrange's VAE kept 2.4 nats and encoded only the tools (latent
+            spread across scenes 0.002-0.06 per dimension; its reconstructions lost the pieces).
         batch_size: per-tool policy batch, and the number of feasibility positives and reward
             samples per step (reference 256).
         lr: Adam learning rate (1e-3).
@@ -76,6 +79,7 @@ class TrainConfig:
     skill_epochs: int = 30
     bc_epochs: int = 30
     vae_batch_size: int = 64
+    vae_beta: float = 1.0
     batch_size: int = 128
     lr: float = 1e-3
     hindsight_p: float = 0.5
@@ -114,6 +118,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_buffer_neg < 0 or self.n_random_neg < 0 or self.n_buffer_neg + self.n_random_neg == 0:
             raise ValueError("need n_buffer_neg + n_random_neg > 0 (both >= 0)")
+        if not self.vae_beta >= 0:
+            raise ValueError(f"vae_beta must be >= 0, got {self.vae_beta}")
         if self.n_cross_tool_neg < 0:
             raise ValueError(f"n_cross_tool_neg must be >= 0, got {self.n_cross_tool_neg}")
         if self.n_mined_neg < 0 or self.mined_steps < 1 or self.mined_lr <= 0:

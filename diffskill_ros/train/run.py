@@ -41,12 +41,20 @@ def seed_everything(seed: int, num_threads: int) -> None:
 def model_config_for(ds: DemoDataset, cfg: TrainConfig) -> SkillModelsConfig:
     """Architecture for a dataset: its tools and action layout, image size, configured head/policy sizes."""
     size = int(ds.rgb.shape[1])
-    vae = VAEConfig(image_size=size)
+    vae = VAEConfig(image_size=size, beta=cfg.vae_beta)
     return SkillModelsConfig(
         task=ds.task, action_tools=ds.action_tools,
         action_slices=tuple(ds.action_slices[t] for t in ds.action_tools), vae=vae,
         head=HeadConfig(latent_dim=vae.latent_dim, hidden=tuple(cfg.head_hidden)),
         policy=PolicyConfig(action_dim=1, image_size=size, conv_strides=tuple(cfg.policy_strides)))
+
+
+def _stored_vae_beta(run: Path) -> float | None:
+    """The VAE KL weight in the run's checkpoint.json (None if none or unreadable)."""
+    try:
+        return float(json.loads((run / CHECKPOINT_JSON).read_text())["config"]["vae"]["beta"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _stage_configs(run: Path) -> dict[str, Any]:
@@ -79,6 +87,10 @@ def train_run(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Trai
     stages = cfg.stages()
     metrics: dict[str, Any] = {}
     if "vae" not in stages and (run / CHECKPOINT_JSON).exists():
+        # The KL weight only shapes VAE training: a continued run keeps the one its VAE had.
+        beta = _stored_vae_beta(run)
+        if beta is not None:
+            mcfg = dataclasses.replace(mcfg, vae=dataclasses.replace(mcfg.vae, beta=beta))
         parts = ("vae",) if "skills" in stages else ()
         models = load_skill_models(run, parts=parts, expected_manifest_digest=ds.manifest_digest, expected_config=mcfg)
         if models.normalization != data.norm:

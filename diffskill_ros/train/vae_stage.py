@@ -15,24 +15,35 @@ from diffskill_ros.train.logs import RunLogger
 from diffskill_ros.train.prepared import PreparedData
 
 _VAL_MAX = 2048
+#: Below this mean per-dimension spread of the held-out latents (the prior's is 1) the VAE has
+#: all but collapsed onto its prior: CutRearrange's at beta 1 measured 0.012, LiftSpread's 0.76.
+COLLAPSED_LATENT_STD = 0.1
 
 
 @torch.no_grad()
 def evaluate_vae(vae: RGBDVAE, data: PreparedData, ids: np.ndarray, batch: int = 256) -> dict[str, float]:
-    """Deterministic (mean-latent) loss and per-channel-group reconstruction MSE on pool ids."""
+    """Deterministic (mean-latent) loss and per-channel-group reconstruction MSE on pool ids, and
+    the spread of the latent means across them (``latent_std_mean`` / ``_min``: per-dimension
+    standard deviation; near 0 the latents carry almost nothing about the scene)."""
     vae.eval()
     tot = {"loss": 0.0, "recon_mse": 0.0, "rgb_mse": 0.0, "depth_mse": 0.0, "kl": 0.0}
+    mus = []
     for i in range(0, ids.size, batch):
         x = data.pool_images(ids[i: i + batch])
         loss, parts = vae.loss(x)
-        recon = vae.decode(vae.encode(x)[0])
+        mu = vae.encode(x)[0]
+        mus.append(mu)
+        recon = vae.decode(mu)
         n = x.shape[0]
         tot["loss"] += float(loss) * n
         tot["kl"] += parts["kl"] * n
         tot["recon_mse"] += float(((recon - x) ** 2).mean()) * n
         tot["rgb_mse"] += float(((recon[:, :3] - x[:, :3]) ** 2).mean()) * n
         tot["depth_mse"] += float(((recon[:, 3] - x[:, 3]) ** 2).mean()) * n
-    return {k: v / max(ids.size, 1) for k, v in tot.items()}
+    out = {k: v / max(ids.size, 1) for k, v in tot.items()}
+    std = torch.cat(mus).std(dim=0) if ids.size > 1 else torch.zeros(vae.config.latent_dim)
+    out["latent_std_mean"], out["latent_std_min"] = float(std.mean()), float(std.min())
+    return out
 
 
 def train_vae(vae: RGBDVAE, data: PreparedData, cfg: TrainConfig, logger: RunLogger) -> dict[str, float]:
@@ -72,5 +83,11 @@ def train_vae(vae: RGBDVAE, data: PreparedData, cfg: TrainConfig, logger: RunLog
     vae.load_state_dict(best_state)
     wall = time.perf_counter() - t0
     val = evaluate_vae(vae, data, val_ids)
+    if val["latent_std_mean"] < COLLAPSED_LATENT_STD:
+        print(f"warning: the VAE's held-out latents barely vary (per-dimension std {val['latent_std_mean']:.3g}, "
+              f"the prior's is 1): it encodes little of the scene, and planning in its latent space will not "
+              f"work; retrain with a lower --vae-beta (now {vae.config.beta:g})", flush=True)
     return {"vae_val_loss": val["loss"], "vae_recon_mse": val["recon_mse"], "vae_rgb_mse": val["rgb_mse"],
-            "vae_depth_mse": val["depth_mse"], "vae_wall_s": wall, "vae_samples_per_s": n_samples / max(wall, 1e-9)}
+            "vae_depth_mse": val["depth_mse"], "vae_latent_std_mean": val["latent_std_mean"],
+            "vae_latent_std_min": val["latent_std_min"], "vae_wall_s": wall,
+            "vae_samples_per_s": n_samples / max(wall, 1e-9)}
