@@ -16,7 +16,8 @@ from diffskill_ros.train.prepared import PreparedData
 
 _VAL_MAX = 2048
 #: Below this mean per-dimension spread of the held-out latents (the prior's is 1) the VAE has
-#: all but collapsed onto its prior: CutRearrange's at beta 1 measured 0.012, LiftSpread's 0.76.
+#: all but collapsed onto its prior. On test-scene images, CutRearrange's at beta 1 measured 0.012
+#: and LiftSpread's 0.76 (docs/RESULTS.md, session 20).
 COLLAPSED_LATENT_STD = 0.1
 
 
