@@ -13,7 +13,8 @@ import numpy as np
 import torch
 
 from diffskill_ros.data.dataset import DemoDataset
-from diffskill_ros.models.checkpoint import CHECKPOINT_JSON, CheckpointError, load_skill_models, save_checkpoint
+from diffskill_ros.models.checkpoint import (CHECKPOINT_JSON, CheckpointError, load_skill_models, read_checkpoint_info,
+                                             save_checkpoint)
 from diffskill_ros.models.heads import HeadConfig
 from diffskill_ros.models.policy import PolicyConfig
 from diffskill_ros.models.skill_set import SkillModels, SkillModelsConfig
@@ -50,10 +51,11 @@ def model_config_for(ds: DemoDataset, cfg: TrainConfig) -> SkillModelsConfig:
 
 
 def _stored_vae_beta(run: Path) -> float | None:
-    """The VAE KL weight in the run's checkpoint.json (None if none or unreadable)."""
+    """The VAE KL weight in the run's checkpoint.json (None if it names none; a corrupt file raises
+    :class:`CheckpointError`, as loading it would)."""
     try:
-        return float(json.loads((run / CHECKPOINT_JSON).read_text())["config"]["vae"]["beta"])
-    except (OSError, ValueError, KeyError, TypeError):
+        return float(read_checkpoint_info(run)["config"]["vae"]["beta"])
+    except (KeyError, TypeError, ValueError):
         return None
 
 
