@@ -74,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--oracle-iterations", type=int, default=None,
                     help="trajopt_oracle Adam iterations (default: the preset's)")
     ap.add_argument("--rl-run", default=None, help="sac/td3 run directory (default <models>/<method>)")
+    ap.add_argument("--reuse-plans", default=None, metavar="DIR",
+                    help="execute the plans of an earlier evaluation (its --out, or its <task>_<method> folder) "
+                         "where they were made with the same models, planner search settings and configuration, "
+                         "instead of planning again: execution-only ablations (--last-subgoal, --max-steps, "
+                         "--zero-steps, --done-threshold) in seconds per episode; other episodes are planned")
     return ap
 
 
@@ -88,21 +93,45 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps, done_threshold=a.done_threshold),
         threads=a.threads,
         ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_preset=a.oracle_preset, oracle_iterations=a.oracle_iterations,
-        rl_run=a.rl_run)
+        rl_run=a.rl_run, reuse_plans=a.reuse_plans)
 
 
-def _load_episode(path: Path, fingerprint: str, configuration: str) -> dict[str, Any] | None:
-    """The finished episode row at ``path`` if it was made with the same settings on the same
-    configuration (``Configuration.content_sha256``: a generator change can redraw index i), else None."""
+def _read_episode(path: Path, key: str, value: str, configuration: str) -> dict[str, Any] | None:
+    """The saved episode at ``path`` (``{"fingerprint", "plan_fingerprint", "configuration", "row"}``)
+    if its ``key`` is ``value`` and it ran on the same configuration (``Configuration.content_sha256``:
+    a generator change can redraw index i), else None."""
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
         return None  # absent or unreadable (a kill mid-write leaves only a temp file): rerun it
-    if not isinstance(doc, dict) or doc.get("fingerprint") != fingerprint or not isinstance(doc.get("row"), dict):
+    if not isinstance(doc, dict) or doc.get(key) != value or not isinstance(doc.get("row"), dict):
         return None
     if doc.get("configuration") != configuration:
         return None
-    return doc["row"]
+    return doc
+
+
+def _reused_plan(cfg, index: int, plan_fingerprint: str, configuration: str) -> tuple[dict[str, Any] | None, str]:
+    """(the plan of configuration ``index`` in ``cfg.reuse_plans`` or None, where it came from or why not)."""
+    root = Path(cfg.reuse_plans)
+    path = next((d / f"config_{index}.json" for d in (root, root / f"{cfg.task}_{cfg.method}")
+                 if (d / f"config_{index}.json").exists()), None)
+    if path is None:
+        return None, f"no config_{index}.json in {root}"
+    doc = _read_episode(path, "plan_fingerprint", plan_fingerprint, configuration)
+    if doc is None or not isinstance(doc["row"].get("plan"), dict):
+        return None, f"{path} was planned with other models or settings, or on another configuration"
+    return doc["row"]["plan"], str(path)
+
+
+def _save_episode(path: Path, fingerprint: str, plan_fingerprint: str | None, configuration: str,
+                  row: dict[str, Any]) -> None:
+    from diffskill_ros.data.trajectory import atomic_write_bytes
+    from diffskill_ros.evaluation.report import json_default
+    saved = {"fingerprint": fingerprint, "configuration": configuration, "row": row}
+    if plan_fingerprint is not None:
+        saved["plan_fingerprint"] = plan_fingerprint
+    atomic_write_bytes(path, lambda f: f.write(json.dumps(saved, default=json_default).encode()))
 
 
 def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str, Any]:
@@ -111,6 +140,8 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
     Each finished episode's row is written atomically to ``<media>/config_<i>.json`` together
     with :meth:`EvalConfig.fingerprint`; a later run with the same settings reuses it (unless
     ``fresh``), so a killed evaluation resumes and disjoint ``start`` ranges can run in parallel.
+    A planning method's episodes also carry :meth:`EvalConfig.plan_fingerprint` (added to older
+    files when they are reused), which ``cfg.reuse_plans`` matches to execute their plans again.
 
     Raises:
         FileNotFoundError / CheckpointError: models missing (see scripts/train_bundled.sh).
@@ -118,9 +149,9 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
     """
     import torch
 
-    from diffskill_ros.evaluation.episode import EpisodeRunner, Episode, score_frames
-    from diffskill_ros.data.trajectory import atomic_write_bytes
-    from diffskill_ros.evaluation.report import json_default, plan_figure, write_run, write_video
+    from diffskill_ros.evaluation.episode import EpisodeRunner, Episode, check_reused_plan, score_frames
+    from diffskill_ros.evaluation.config import PLANNING_METHODS
+    from diffskill_ros.evaluation.report import plan_figure, write_run, write_video
     from diffskill_ros.losses import success
     from diffskill_ros.models import load_skill_models
     from diffskill_ros.tasks import load_task
@@ -139,12 +170,18 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
     rows = []
     runner = env = None
     fingerprint = cfg.fingerprint()
+    plan_fp = cfg.plan_fingerprint() if cfg.method in PLANNING_METHODS else None
     for i in cfg.indices():
         row_path = media / f"config_{i}.json"
         conf = make_configuration(task, cfg.split, i, cfg.seed, profile=cfg.profile)
         conf_sha = conf.content_sha256()
-        row = None if fresh else _load_episode(row_path, fingerprint, conf_sha)
-        if row is not None:
+        doc = None if fresh else _read_episode(row_path, "fingerprint", fingerprint, conf_sha)
+        if doc is not None:
+            row = doc["row"]
+            if plan_fp is not None and doc.get("plan_fingerprint") != plan_fp:
+                # made with these very settings before plans were fingerprinted: record it, so that
+                # its plan can be reused
+                _save_episode(row_path, fingerprint, plan_fp, conf_sha, row)
             rows.append(row)
             log(f"{cfg.task} {cfg.method} config {i}: NI {row['normalized_improvement']:.3f} (finished earlier, "
                 f"{row_path})")
@@ -160,14 +197,25 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
                 from diffskill_ros.sim.env import DoughEnv
                 env = DoughEnv(task, cfg.profile)
                 runner = EpisodeRunner(cfg, task, env, models)
-            ep = runner.run(conf)
+            plan = None
+            if cfg.reuse_plans is not None:
+                plan, source = _reused_plan(cfg, i, plan_fp, conf_sha)
+                if plan is not None:
+                    try:
+                        check_reused_plan(plan, runner.H, len(runner.names), models.config.vae.latent_dim)
+                    except ValueError as exc:
+                        plan, source = None, f"{source} holds a malformed plan: {exc}"
+                log(f"{cfg.task} {cfg.method} config {i}: " + (f"executing the plan of {source}" if plan is not None
+                                                              else f"planning ({source})"))
+            ep = runner.run(conf, plan=plan)
+            if plan is not None:
+                ep.plan = {**plan, "reused_from": source}
         if cfg.figure:
             plan_figure(media / f"config_{i}.png", ep)
         if cfg.video:
             write_video(media / f"config_{i}.mp4", ep, cfg.fps)
         rows.append(ep.summary())
-        saved = {"fingerprint": fingerprint, "configuration": conf_sha, "row": rows[-1]}
-        atomic_write_bytes(row_path, lambda f: f.write(json.dumps(saved, default=json_default).encode()))
+        _save_episode(row_path, fingerprint, plan_fp, conf_sha, rows[-1])
         log(f"{cfg.task} {cfg.method} config {i} ({conf.stage}): NI {ep.final_ni:.3f}"
             f"{' success' if ep.success else ''}, plan {(ep.plan or {}).get('skills')}, {ep.wall_s:.1f} s")
     meta = {"config": dataclasses.asdict(cfg), "models": str(cfg.models_dir()), "media": str(media)}

@@ -213,3 +213,53 @@ def test_compare_pairs_runs_by_configuration(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         compare_main(["--help"])
     assert e.value.code == 0
+
+
+def test_reused_plans_replay_the_episode_and_make_execution_ablations_cheap(tiny_models, tmp_path):
+    """--reuse-plans executes an earlier run's plans: the same episode as replanning, for
+    execution-only changes too; plans made with other planner settings are not taken."""
+    quiet = dict(configs=2, figure=False, video=False)
+    first = run_evaluation(tiny_config(tiny_models, tmp_path / "a", **quiet), log=lambda s: None)
+    logs = []
+    again = run_evaluation(tiny_config(tiny_models, tmp_path / "b", reuse_plans=str(tmp_path / "a"), **quiet),
+                           log=logs.append)
+    assert sum("executing the plan of" in m for m in logs) == 2
+    for ep, ref in zip(again["episodes"], first["episodes"]):
+        assert ep["plan"]["reused_from"].endswith(f"config_{ref['index']}.json")
+        assert ep["plan"]["latents"] == ref["plan"]["latents"] and ep["plan"]["tool_ids"] == ref["plan"]["tool_ids"]
+        assert ep["ni_curve"] == ref["ni_curve"] and ep["normalized_improvement"] == ref["normalized_improvement"]
+    # an execution-only ablation reuses them (its own results are new: another fingerprint)
+    base = tiny_config(tiny_models, tmp_path / "c", **quiet)
+    ablation = dataclasses.replace(base, planner=dataclasses.replace(base.planner, last_subgoal="goal"),
+                                   executor=ExecutorConfig(max_steps=3, zero_steps=1),
+                                   reuse_plans=str(tmp_path / "a" / "LiftSpread_diffskill"))
+    assert ablation.plan_fingerprint() == base.plan_fingerprint() and ablation.fingerprint() != base.fingerprint()
+    logs.clear()
+    run_evaluation(ablation, log=logs.append)
+    assert sum("executing the plan of" in m for m in logs) == 2
+    # other planner settings plan afresh, and so does a malformed plan
+    row0 = tmp_path / "a" / "LiftSpread_diffskill" / "config_0.json"
+    doc = json.loads(row0.read_text())
+    doc["row"]["plan"]["latents"] = doc["row"]["plan"]["latents"][:1]
+    row0.write_text(json.dumps(doc))
+    other = dataclasses.replace(base, out=str(tmp_path / "d"), planner=dataclasses.replace(base.planner, iterations=4),
+                                reuse_plans=str(tmp_path / "a"))
+    assert other.plan_fingerprint() != base.plan_fingerprint()
+    logs.clear()
+    run_evaluation(dataclasses.replace(base, out=str(tmp_path / "e"), reuse_plans=str(tmp_path / "a")),
+                   log=logs.append)
+    assert any("malformed plan" in m for m in logs) and sum("executing the plan of" in m for m in logs) == 1
+    logs.clear()
+    run_evaluation(other, log=logs.append)
+    assert sum("planned with other models or settings" in m for m in logs) == 2
+    # an episode saved before plans had fingerprints gets one when it is reused as a finished episode
+    row1 = tmp_path / "a" / "LiftSpread_diffskill" / "config_1.json"
+    doc = json.loads(row1.read_text())
+    row1.write_text(json.dumps({k: v for k, v in doc.items() if k != "plan_fingerprint"}))
+    logs.clear()
+    run_evaluation(tiny_config(tiny_models, tmp_path / "a", start=1, configs=1, figure=False, video=False),
+                   log=logs.append)
+    assert "finished earlier" in logs[0] and json.loads(row1.read_text())["plan_fingerprint"] == base.plan_fingerprint()
+    with pytest.raises(ValueError, match="reuse_plans"):
+        tiny_config(tiny_models, tmp_path, "bc", reuse_plans=str(tmp_path / "a"))
+    assert config_from_args(build_parser().parse_args(["--reuse-plans", "x"])).reuse_plans == "x"

@@ -14,6 +14,10 @@ MAIN_METHODS = ("diffskill", "trajopt_oracle", "bc", "sac", "td3")
 ABLATION_METHODS = ("single_tool_a", "single_tool_b", "no_discrete_planning", "direct_execution_random",
                     "direct_execution_oracle", "oracle_sequence_planning")
 METHODS = MAIN_METHODS + ABLATION_METHODS
+#: the methods that plan (sequence search and/or subgoal optimisation): their plans can be reused
+PLANNING_METHODS = ("diffskill", "single_tool_a", "single_tool_b", "no_discrete_planning", "oracle_sequence_planning")
+#: settings that change how a plan is executed or scored but not the plan itself
+_EXECUTION_ONLY = ("executor", "metric_seed", "ni_every", "through_ros", "oracle_preset", "oracle_iterations", "rl_run")
 METHOD_NOTES = {
     "diffskill": "exhaustive K^H tool-sequence search + Adam subgoals, skill policies toward decoded subgoals",
     "trajopt_oracle": "gradient trajectory optimisation of all tools from the full simulator state (oracle)",
@@ -62,6 +66,12 @@ class EvalConfig:
             iterations on the full 500-point x 50-step shape term: ~1 h per episode here).
         oracle_iterations: trajopt_oracle Adam iterations (None = the preset's).
         rl_run: sac/td3 run directory (default ``<models>/<method>``).
+        reuse_plans: an earlier evaluation's folder (its ``--out`` or its ``<task>_<method>``
+            media folder) whose plans to execute instead of planning again, for each
+            configuration whose plan was made with the same :meth:`plan_fingerprint` (the
+            same models, planner search settings and configuration). Execution-only ablations
+            (``executor``, ``planner.last_subgoal``) then cost seconds, not minutes, per episode;
+            the results are those of replanning, since planning is deterministic.
     """
 
     task: str = "LiftSpread"
@@ -85,6 +95,7 @@ class EvalConfig:
     oracle_preset: str = "fast"
     oracle_iterations: int | None = None
     rl_run: str | None = None
+    reuse_plans: str | None = None
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -98,6 +109,9 @@ class EvalConfig:
             raise ValueError(f"oracle_preset must be one of {list(PRESETS)}, got {self.oracle_preset!r}")
         if self.through_ros and self.method != "diffskill":
             raise ValueError("--through-ros runs the DiffSkill planner and policy nodes: method must be 'diffskill'")
+        if self.reuse_plans is not None and (self.method not in PLANNING_METHODS or self.through_ros):
+            raise ValueError(f"reuse_plans needs an in-process method that plans ({', '.join(PLANNING_METHODS)}); "
+                             f"got {self.method!r}{' through ROS' if self.through_ros else ''}")
         # 'auto' planner settings become the models' own (planner.json) here, so episodes, their
         # fingerprint and the ROS nodes' parameters all see concrete values.
         from diffskill_ros.planning.config import resolve_for_run
@@ -119,13 +133,26 @@ class EvalConfig:
         Includes the models this method loads: ``checkpoint.json``'s config, normalisation and
         the weight digests of :meth:`model_parts` (so retraining them invalidates old episodes,
         adding another part such as BC to the bundle does not); sac/td3 hash their run's files.
+        Where the plans came from (``reuse_plans``) is not hashed: a reused plan is the plan.
         """
+        return self._settings_hash(plan_only=False)
+
+    def plan_fingerprint(self) -> str:
+        """Hash of every setting that changes a plan: :meth:`fingerprint`'s less the execution-only
+        ones (executor, metric, ``planner.last_subgoal``: which image the last skill is given)."""
+        return self._settings_hash(plan_only=True)
+
+    def _settings_hash(self, plan_only: bool) -> str:
         import dataclasses
         import hashlib
         import json
         d = dataclasses.asdict(self)
-        for k in ("configs", "start", "out", "figure", "video", "fps", "models"):
+        for k in ("configs", "start", "out", "figure", "video", "fps", "models", "reuse_plans"):
             d.pop(k)
+        if plan_only:
+            for k in _EXECUTION_ONLY:
+                d.pop(k)
+            d["planner"].pop("last_subgoal")
         # planner settings added later are hashed only when they differ from the behaviour they
         # added to, so older episodes stay valid
         for k, before in _PLANNER_DEFAULTS_BEFORE_THEY_EXISTED.items():

@@ -86,6 +86,25 @@ def plan_summary(plan, names: tuple[str, ...]) -> dict[str, Any]:
     return plan.summary(names)
 
 
+def check_reused_plan(plan: Any, H: int, K: int, D: int) -> tuple[list[int], torch.Tensor]:
+    """(tool ids, latents (H, D) float32) of an earlier episode's ``plan`` row.
+
+    Raises:
+        ValueError: not a plan of H skills over K tools with finite D-dim latents (a hand-edited
+            or foreign file): the caller plans afresh.
+    """
+    try:
+        tools = [int(k) for k in plan["tool_ids"]]
+        latents = torch.tensor(plan["latents"], dtype=torch.float32)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"not a plan row: {exc!r}") from None
+    if len(tools) != H or not all(0 <= k < K for k in tools):
+        raise ValueError(f"tool_ids {tools} is not {H} tools in [0, {K})")
+    if latents.shape != (H, D) or not bool(torch.isfinite(latents).all()):
+        raise ValueError(f"latents of shape {tuple(latents.shape)} (want ({H}, {D}), finite)")
+    return tools, latents
+
+
 def oracle_sequence(task, names: tuple[str, ...], H: int) -> tuple[int, ...]:
     """direct_execution_oracle's tool sequence: one stage per skill in the task YAML's order, the
     last skill repeated for the stages after it (CutRearrange: knife, gripper, gripper, one cut
@@ -129,8 +148,14 @@ class EpisodeRunner:
         return tuple(int(k) for k in rng.integers(0, K, self.H))
 
     # ------------------------------------------------------------------ methods
-    def run(self, configuration) -> Episode:
-        """One episode of ``cfg.method`` on ``configuration``."""
+    def run(self, configuration, plan: dict[str, Any] | None = None) -> Episode:
+        """One episode of ``cfg.method`` on ``configuration``.
+
+        Args:
+            configuration: the task configuration.
+            plan: a planning method's earlier plan for it (a row's ``plan``, checked by
+                :func:`check_reused_plan`) to execute instead of planning again.
+        """
         t0 = time.perf_counter()
         env, cfg = self.env, self.cfg
         env.reset(configuration)
@@ -154,11 +179,14 @@ class EpisodeRunner:
                 policy, tools, goals = models_policy(self.models), list(self.tool_sequence(configuration.index)), \
                     [goal_obs] * self.H
             else:
-                seqs = None if m == "diffskill" else [self.tool_sequence(configuration.index)]
-                res = plan_with_models(self.models, obs, goal_obs, _with_horizon(cfg.planner, self.H), seqs)
-                plan = plan_summary(res, self.names)
-                subgoals = plan_goal_images(self.models, res.latents, goal, cfg.planner)
-                policy, tools = models_policy(self.models), list(res.tools)
+                if plan is None:
+                    seqs = None if m == "diffskill" else [self.tool_sequence(configuration.index)]
+                    res = plan_with_models(self.models, obs, goal_obs, _with_horizon(cfg.planner, self.H), seqs)
+                    plan, tools, latents = plan_summary(res, self.names), list(res.tools), res.latents
+                else:
+                    tools, latents = check_reused_plan(plan, self.H, len(self.names), self.models.config.vae.latent_dim)
+                subgoals = plan_goal_images(self.models, latents, goal, cfg.planner)
+                policy = models_policy(self.models)
                 goals = [self.observe(subgoals[0][i], subgoals[1][i]) for i in range(self.H)]
             if plan is None:
                 plan = {"skills": [self.names[k] for k in tools] if m != "bc" else ["bc"], "tool_ids": tools}
