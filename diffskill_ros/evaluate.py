@@ -51,6 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--objective", default="auto", choices=("product", "log", "auto"),
                     help="planner loss: the reference's product, or its log (gradients where a feasibility is ~0); "
                          "default auto: the models' planner.json, else product")
+    ap.add_argument("--latent-prior", default="auto", choices=("standard", "data", "auto"),
+                    help="where the planner searches: N(0, I) and ||z||^2 <= M (standard, the reference), or the "
+                         "training images' latent distribution (data: the models' latent_prior.json); default "
+                         "auto: the models' planner.json, else standard")
     ap.add_argument("--rerank", type=int, default=p.rerank,
                     help="re-score each sequence's best M seeds at the latents of their decoded subgoal images "
                          "and choose by that (0 = off, the reference)")
@@ -89,7 +93,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         models=a.models, out=a.out, through_ros=a.through_ros,
         planner=PlannerConfig(horizon=a.horizon, n_seeds=a.seeds, iterations=a.iterations, lr=a.lr, dtype=a.dtype,
                               objective=a.objective, fused=not a.planner_autograd, rerank=a.rerank,
-                              last_subgoal=a.last_subgoal),
+                              last_subgoal=a.last_subgoal, latent_prior=a.latent_prior),
         executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps, done_threshold=a.done_threshold),
         threads=a.threads,
         ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_preset=a.oracle_preset, oracle_iterations=a.oracle_iterations,

@@ -37,7 +37,8 @@ class PlannerNodeConfig:
         threads: torch CPU threads (plans depend on it).
         sensor_qos: 'sensor_data' (best effort, the contract) or 'reliable' (lockstep runs).
         camera_frame: frame id of the subgoal images.
-        planner: planner settings (objective 'auto': the models' ``planner.json``, else product).
+        planner: planner settings (objective and latent_prior 'auto': the models' ``planner.json``,
+            else the reference's product / standard).
     """
 
     task: str = "LiftSpread"
@@ -46,7 +47,7 @@ class PlannerNodeConfig:
     threads: int = 1
     sensor_qos: str = "sensor_data"
     camera_frame: str = "camera_color_optical_frame"
-    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(objective="auto"))
+    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(objective="auto", latent_prior="auto"))
 
 
 class PlannerNode(Node):
@@ -82,7 +83,7 @@ class PlannerNode(Node):
         self.create_service(Trigger, "planner/plan", self.plan_callback)
         self.get_logger().info(f"planner_node ready: {cfg.task}, {self.models.config.n_tools} tools, H {H}, "
                                f"{self.planner_cfg.n_seeds} seeds x {self.planner_cfg.iterations} iterations, "
-                               f"objective {self.planner_cfg.objective}")
+                               f"objective {self.planner_cfg.objective}, latent prior {self.planner_cfg.latent_prior}")
 
     def image_callback(self, topic: str, msg: Image) -> None:
         """Keep the latest image per topic; maybe plan for a new goal."""

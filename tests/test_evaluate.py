@@ -263,3 +263,23 @@ def test_reused_plans_replay_the_episode_and_make_execution_ablations_cheap(tiny
     with pytest.raises(ValueError, match="reuse_plans"):
         tiny_config(tiny_models, tmp_path, "bc", reuse_plans=str(tmp_path / "a"))
     assert config_from_args(build_parser().parse_args(["--reuse-plans", "x"])).reuse_plans == "x"
+
+
+def test_data_latent_prior_episodes_and_their_fingerprint(tiny_models, tmp_path):
+    import shutil
+    models = tmp_path / "models"
+    shutil.copytree(tiny_models, models)
+    base = tiny_config(models, tmp_path / "out", figure=False, video=False)
+    data = dataclasses.replace(base, planner=dataclasses.replace(base.planner, latent_prior="data"))
+    ep = run_evaluation(data, log=lambda s: None)["episodes"][0]
+    assert np.isfinite(ep["normalized_improvement"]) and len(ep["plan"]["latents"]) == 2
+    assert data.fingerprint() != base.fingerprint() and data.plan_fingerprint() != base.plan_fingerprint()
+    prior = json.loads((models / "latent_prior.json").read_text())
+    before = data.fingerprint()
+    (models / "latent_prior.json").write_text(json.dumps({**prior, "std": [2 * s for s in prior["std"]]}))
+    assert data.fingerprint() != before and base.fingerprint() == tiny_config(models, tmp_path).fingerprint()
+    (models / "planner.json").write_text('{"latent_prior": "data"}')
+    cli = config_from_args(build_parser().parse_args(["--models", str(models)]))
+    assert cli.planner.latent_prior == "data"
+    assert config_from_args(build_parser().parse_args(["--models", str(models), "--latent-prior", "standard"])
+                            ).planner.latent_prior == "standard"

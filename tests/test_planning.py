@@ -303,3 +303,58 @@ def test_last_subgoal_goal_hands_the_last_skill_the_goal_image_itself():
         plan_goal_images(models, lat, (rgb_goal[:32], depth_goal), PlannerConfig(last_subgoal="goal"))
     with pytest.raises(ValueError, match="last_subgoal"):
         PlannerConfig(last_subgoal="final")
+
+
+def test_data_latent_prior_searches_where_the_data_is():
+    """latent_prior 'data': seeds and ball in the data's whitened coordinates. With m = 0, s = 1 it is
+    the reference's search exactly; a goal outside the standard ball but on the data is reached."""
+    from diffskill_ros.models.latent_prior import LatentPrior, standard_prior
+    kw = dict(horizon=2, n_seeds=64, iterations=150, lr=0.05, dtype="float32")
+    cfg = PlannerConfig(**kw)
+    a = search_plans(feasibility, reward, torch.zeros(2), GOAL, 2, cfg)
+    b = search_plans(feasibility, reward, torch.zeros(2), GOAL, 2, cfg, prior=standard_prior(2))
+    assert a.tools == b.tools and torch.equal(a.latents, b.latents) and a.score == b.score
+    # the data lie around (3, 3) +- (0.5, 2): the goal (3, 3) has ||z||^2 = 18 > M = 8
+    far, prior = torch.tensor([3.0, 3.0]), LatentPrior(torch.tensor([3.0, 3.0]), torch.tensor([0.5, 2.0]), 100)
+    only_one = lambda tool, a_, b_: torch.ones(a_.shape[0])  # noqa: E731 - every move feasible
+    std = search_plans(only_one, reward, torch.zeros(2), far, 1, PlannerConfig(**kw))
+    dat = search_plans(only_one, reward, torch.zeros(2), far, 1, PlannerConfig(**kw), prior=prior)
+    assert float((std.latents[-1] - far).norm()) > 1.0  # the ball of M = 8 stops it short
+    torch.testing.assert_close(dat.latents[-1], far, atol=0.05, rtol=0)
+    for s in dat.sequences:  # every kept latent inside the data's ellipsoid
+        u = prior.to_whitened(s.top_latents)
+        assert float((u ** 2).sum(-1).max()) <= PlannerConfig().max_sq_norm * (1 + 1e-5)
+    with pytest.raises(ValueError, match="dimensions"):
+        search_plans(only_one, reward, torch.zeros(3), torch.zeros(3), 1, PlannerConfig(**kw), prior=prior)
+
+
+def test_data_latent_prior_fused_and_autograd_agree_and_need_the_models_prior(tmp_path):
+    from diffskill_ros.models.latent_prior import LatentPrior
+    from diffskill_ros.planning import plan_with_models, resolve_for_run
+    models = _tiny_skill_models(2)
+    obs, goal = torch.rand(1, 4, 64, 64), torch.rand(1, 4, 64, 64)
+    kw = dict(horizon=2, n_seeds=24, iterations=30, lr=0.1, dtype="float32", latent_prior="data")
+    with pytest.raises(ValueError, match="latent prior"):
+        plan_with_models(models, obs, goal, PlannerConfig(**kw))
+    g = torch.Generator().manual_seed(3)
+    models.latent_prior = LatentPrior(torch.randn(8, generator=g), 0.2 + torch.rand(8, generator=g), 10)
+    a = plan_with_models(models, obs, goal, PlannerConfig(fused=False, **kw))
+    b = plan_with_models(models, obs, goal, PlannerConfig(fused=True, **kw))
+    assert a.tools == b.tools
+    torch.testing.assert_close(b.latents, a.latents, atol=1e-4, rtol=1e-4)
+    u = models.latent_prior.to_whitened(b.latents)
+    assert float((u ** 2).sum(-1).max()) <= 8.0 * (1 + 1e-5)
+    with pytest.raises(ValueError, match="resolved"):
+        plan_with_models(models, obs, goal, PlannerConfig(**{**kw, "latent_prior": "auto"}))
+    # planner.json names it; 'auto' takes it, an explicit choice wins
+    auto = PlannerConfig(objective="auto", latent_prior="auto")
+    assert resolve_for_run(auto, tmp_path).latent_prior == "standard"
+    (tmp_path / "planner.json").write_text('{"latent_prior": "data"}')
+    r = resolve_for_run(auto, tmp_path)
+    assert (r.latent_prior, r.objective) == ("data", "product")
+    assert resolve_for_run(PlannerConfig(latent_prior="standard"), tmp_path).latent_prior == "standard"
+    (tmp_path / "planner.json").write_text('{"latent_prior": "wide"}')
+    with pytest.raises(ValueError, match="latent_prior"):
+        resolve_for_run(auto, tmp_path)
+    with pytest.raises(ValueError, match="latent_prior"):
+        PlannerConfig(latent_prior="wide")

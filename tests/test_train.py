@@ -401,3 +401,38 @@ def test_mined_negatives_find_where_the_head_is_confident():
     far = _BumpHead(torch.tensor([5.0, 0.0, 0.0, 0.0]))
     _, zg = mine_feasible_pairs(far, z_start, 8, steps=80, lr=0.5, max_sq_norm=8.0, gen=gen)
     torch.testing.assert_close(zg.norm(dim=1), torch.full((8,), 8.0 ** 0.5), atol=1e-3, rtol=0)
+
+
+def test_the_vae_stage_fits_the_latent_prior_and_the_cli_refits_it(tiny_run, tmp_path, capsys):
+    """latent_prior.json holds the training images' latent mean / std, tied to the VAE weights."""
+    import shutil
+
+    from diffskill_ros.models.latent_prior import LATENT_PRIOR_JSON, MIN_STD, load_latent_prior
+    from diffskill_ros.train.latent_prior import main
+    root, _, m = tiny_run
+    run = tmp_path / "run"
+    shutil.copytree(root / "run", run)
+    models = load_skill_models(run, parts=("vae", "skills"))
+    prior = models.latent_prior
+    assert prior is not None and models.latent_prior_error is None and prior.dim == 8
+    ds = DemoDataset.load(root / "data")
+    data = PreparedData.from_dataset(ds)
+    ids = data.vae_pool(data.split_trajs("train"))
+    mu = models.encode(data.pool_images(ids)).double()
+    assert prior.n_images == ids.size == m["latent_prior_n_images"]
+    torch.testing.assert_close(prior.mean, mu.mean(0).float(), atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(prior.std, mu.std(0).clamp_min(MIN_STD).float(), atol=1e-5, rtol=1e-4)
+    # a run trained before the file existed: the command fits the same one
+    before = (run / LATENT_PRIOR_JSON).read_text()
+    (run / LATENT_PRIOR_JSON).unlink()
+    assert load_skill_models(run).latent_prior is None and "not found" in load_skill_models(run).latent_prior_error
+    assert main(["--data", str(root / "data"), "--models", str(run)]) == 0
+    assert json.loads(capsys.readouterr().out)["latent_prior_n_images"] == ids.size
+    assert (run / LATENT_PRIOR_JSON).read_text() == before
+    # stale (another VAE) and corrupt files are refused with the file named; loading still works
+    with pytest.raises(ValueError, match="other VAE weights"):
+        load_latent_prior(run, "0" * 64, 8)
+    (run / LATENT_PRIOR_JSON).write_text('{"format": "diffskill_ros.latent_prior", "mean": [1, "x"]')
+    loaded = load_skill_models(run)
+    assert loaded.latent_prior is None and LATENT_PRIOR_JSON in loaded.latent_prior_error
+    assert main(["--data", str(root / "data"), "--models", str(tmp_path / "nope")]) == 2

@@ -8,7 +8,8 @@ from pathlib import Path
 from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig
 
 #: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).
-_PLANNER_DEFAULTS_BEFORE_THEY_EXISTED = {"objective": "product", "rerank": 0, "last_subgoal": "decoded"}
+_PLANNER_DEFAULTS_BEFORE_THEY_EXISTED = {"objective": "product", "rerank": 0, "last_subgoal": "decoded",
+                                         "latent_prior": "standard"}
 
 MAIN_METHODS = ("diffskill", "trajopt_oracle", "bc", "sac", "td3")
 ABLATION_METHODS = ("single_tool_a", "single_tool_b", "no_discrete_planning", "direct_execution_random",
@@ -171,6 +172,10 @@ class EvalConfig:
                                "weights": {p: c.get("weights", {}).get(p) for p in parts}}
             except ValueError:
                 d["models"] = ckpt.read_text()
+            if self.planner.latent_prior == "data":  # the planner searches where this file says
+                from diffskill_ros.models.latent_prior import LATENT_PRIOR_JSON
+                prior = self.models_dir() / LATENT_PRIOR_JSON
+                d["latent_prior"] = prior.read_text() if prior.is_file() else None
         elif self.method in ("sac", "td3"):
             run = Path(self.rl_run or self.models_dir() / self.method)
             d["models"] = sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in run.glob("*") if f.is_file()) \

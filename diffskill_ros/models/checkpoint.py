@@ -7,6 +7,8 @@ A run directory holds::
     vae.safetensors     part 'vae'     (stage 1)
     skills.safetensors  part 'skills'  (stage 2: policies, feasibility, reward)
     bc.safetensors      part 'bc'      (BC baseline)
+    latent_prior.json   the training images' latent distribution, tied to the VAE weights
+                        (:mod:`diffskill_ros.models.latent_prior`; optional)
 
 Loading checks, in order, and raises :class:`CheckpointError` with the file and the reason: the
 JSON parses and has this format/version; the config builds; each requested part is present;
@@ -28,6 +30,7 @@ from safetensors.torch import load_file, save_file
 from diffskill_ros.config import from_dict, to_dict
 from diffskill_ros.data.normalize import Normalization
 from diffskill_ros.data.trajectory import atomic_write_bytes, file_sha256
+from diffskill_ros.models.latent_prior import load_latent_prior
 from diffskill_ros.models.skill_set import PARTS, SkillModels, SkillModelsConfig
 
 CHECKPOINT_FORMAT = "diffskill_ros.skill_models"
@@ -156,4 +159,11 @@ def load_skill_models(run_dir: str | os.PathLike, device: str | torch.device = "
                 raise CheckpointError(f"{path}: {k} has shape {tuple(v.shape)}, config expects {tuple(state[k].shape)}")
         state.update(tensors)
     models.load_state_dict(state)
+    models.latent_prior, models.latent_prior_error = None, "the VAE was not loaded"
+    if "vae" in parts:
+        try:
+            models.latent_prior = load_latent_prior(d, doc.get("weights", {}).get("vae"), config.vae.latent_dim)
+            models.latent_prior_error = None
+        except (FileNotFoundError, ValueError) as e:  # only planning with latent_prior='data' needs it
+            models.latent_prior_error = str(e)
     return models.to(device).eval()

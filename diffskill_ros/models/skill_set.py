@@ -78,6 +78,10 @@ class SkillModels(nn.Module):
         self.feasibility = nn.ModuleList(FeasibilityPredictor(c.head) for _ in c.action_tools)
         self.reward = RewardPredictor(c.head)
         self.bc = GoalConditionedPolicy(dataclasses.replace(c.policy, action_dim=c.action_dim))
+        # the training images' latent distribution (models.latent_prior), set by load_skill_models
+        # from latent_prior.json; when absent or stale, latent_prior_error says why
+        self.latent_prior = None
+        self.latent_prior_error: str | None = "no latent prior fitted for these models"
 
     def part_state(self, part: str) -> dict[str, torch.Tensor]:
         """state_dict entries of one checkpoint part ('vae', 'skills', 'bc')."""

@@ -12,8 +12,12 @@ from pathlib import Path
 OBJECTIVES = ("product", "log", "auto")
 #: the file in a run directory naming the planner settings its models were validated with.
 PLANNER_JSON = "planner.json"
-#: the settings ``planner.json`` may name.
-BUNDLE_SETTINGS = ("objective",)
+#: where the planner's seeds and ball live ('auto': the run directory's ``planner.json``).
+LATENT_PRIORS = ("standard", "data", "auto")
+#: the settings ``planner.json`` may name, with their valid values there.
+BUNDLE_SETTINGS = {"objective": ("product", "log"), "latent_prior": ("standard", "data")}
+#: what 'auto' means without ``planner.json`` (the reference).
+_REFERENCE = {"objective": "product", "latent_prior": "standard"}
 
 
 @dataclass(frozen=True)
@@ -51,6 +55,13 @@ class PlannerConfig:
             reference: G(z_H), like every other subgoal) or 'goal' (the goal image itself; z_H is
             optimised toward the goal anyway, and G(z_H) is a blurred copy of it). See
             :func:`~diffskill_ros.planning.search.plan_goal_images`.
+        latent_prior: where seeds and ball live. 'standard' (the reference): z ~ N(0, I) and
+            ||z||^2 <= M. 'data': in the training images' latent distribution, the models'
+            :class:`~diffskill_ros.models.latent_prior.LatentPrior` (mean m, std s per dimension):
+            Adam runs on u = (z - m) / s, seeds u ~ N(0, I), ||u||^2 <= M. A VAE with a low KL
+            weight puts most of its data outside the standard ball (CutRearrange at beta 0.02:
+            median ||z||^2 21 against M = 8; docs/RESULTS.md, session 21). 'auto' (the entry
+            points' default): the models' ``planner.json``, else 'standard'.
         seed: seed of the initial latents (planning is deterministic for a fixed seed and
             thread count).
         batch_sequences: optimise all K^H sequences in one batch (same result, faster).
@@ -75,6 +86,7 @@ class PlannerConfig:
     fused: bool = True
     rerank: int = 0
     last_subgoal: str = "decoded"
+    latent_prior: str = "standard"
 
     def __post_init__(self) -> None:
         if self.horizon < 0 or self.n_seeds < 1 or self.iterations < 0 or self.top_k < 1:
@@ -89,19 +101,23 @@ class PlannerConfig:
             raise ValueError(f"rerank must be >= 0, got {self.rerank}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if self.latent_prior not in LATENT_PRIORS:
+            raise ValueError(f"latent_prior must be one of {LATENT_PRIORS}, got {self.latent_prior!r}")
 
 
 def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerConfig:
-    """``cfg`` with its 'auto' settings replaced by the run directory's ``planner.json``.
+    """``cfg`` with its 'auto' settings (``objective``, ``latent_prior``) replaced by the run
+    directory's ``planner.json``.
 
     A bundle can name the planner settings it was validated with (``{"objective": "log"}``,
-    models/GatherTransport); settings the caller chose explicitly win. Without the file, 'auto'
-    means the reference's 'product'.
+    models/GatherTransport); settings the caller chose explicitly win. Without the file, or
+    where it names none, 'auto' means the reference's ('product', 'standard').
 
     Raises:
         ValueError: ``planner.json`` is not a JSON object of known settings with valid values.
     """
-    if cfg.objective != "auto":
+    auto = [k for k in BUNDLE_SETTINGS if getattr(cfg, k) == "auto"]
+    if not auto:
         return cfg
     path = Path(run_dir) / PLANNER_JSON
     bundled: dict = {}
@@ -111,10 +127,12 @@ def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerCo
         except ValueError as exc:
             raise ValueError(f"{path}: not valid JSON ({exc})") from exc
         if not isinstance(bundled, dict) or set(bundled) - set(BUNDLE_SETTINGS):
-            raise ValueError(f"{path}: must be a JSON object with keys among {BUNDLE_SETTINGS}, got {bundled!r}")
-        if bundled.get("objective", "product") not in ("product", "log"):
-            raise ValueError(f"{path}: objective must be 'product' or 'log', got {bundled['objective']!r}")
-    return dataclasses.replace(cfg, objective=bundled.get("objective", "product"))
+            raise ValueError(f"{path}: must be a JSON object with keys among {tuple(BUNDLE_SETTINGS)}, "
+                             f"got {bundled!r}")
+        for k, v in bundled.items():
+            if v not in BUNDLE_SETTINGS[k]:
+                raise ValueError(f"{path}: {k} must be one of {BUNDLE_SETTINGS[k]}, got {v!r}")
+    return dataclasses.replace(cfg, **{k: bundled.get(k, _REFERENCE[k]) for k in auto})
 
 
 @dataclass(frozen=True)

@@ -146,7 +146,7 @@ def _batch_terms(z: torch.Tensor, z_obs: torch.Tensor, z_goal: torch.Tensor, seq
 
 def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tensor, z_goal: torch.Tensor,
                  n_tools: int, cfg: PlannerConfig, sequences: Sequence[Sequence[int]] | None = None,
-                 fused: FusedHeadsLoss | None = None) -> PlanResult:
+                 fused: FusedHeadsLoss | None = None, prior=None) -> PlanResult:
     """Optimise N subgoal seeds for each tool sequence and return the best (sequence, subgoals).
 
     Args:
@@ -160,9 +160,14 @@ def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tens
         fused: the same heads as a :class:`~diffskill_ros.planning.fused.FusedHeadsLoss`: the Adam
             steps then use its chunked loss and gradient instead of autograd (float32 only;
             bfloat16 keeps autocast + autograd).
+        prior: where to search (``cfg.latent_prior == 'data'``): a
+            :class:`~diffskill_ros.models.latent_prior.LatentPrior` (mean m, std s, (D,) each).
+            Adam then runs on u with z = m + s * u, seeds u ~ N(0, I) and the ball on u. None:
+            on z itself (the reference; the same as m = 0, s = 1).
 
     Returns:
-        :class:`PlanResult` (the best seed over all sequences; ties go to the earlier sequence).
+        :class:`PlanResult` (the best seed over all sequences; ties go to the earlier sequence);
+        its latents are z, whatever space the search ran in.
     """
     H = cfg.horizon
     if H < 1:
@@ -172,6 +177,13 @@ def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tens
         raise ValueError(f"every sequence needs {H} tool ids in [0, {n_tools}), got {seqs}")
     z_obs, z_goal = z_obs.detach().float().reshape(1, -1), z_goal.detach().float().reshape(1, -1)
     D, N, S = z_obs.shape[1], cfg.n_seeds, len(seqs)
+    if prior is not None and prior.dim != D:
+        raise ValueError(f"the latent prior has {prior.dim} dimensions, the latents {D}")
+    if prior is None:
+        to_z, grad_scale = (lambda u: u), None
+    else:  # search in the data's whitened coordinates: dC/du = s * dC/dz
+        m_, s_ = prior.mean.float(), prior.std.float()
+        to_z, grad_scale = (lambda u: torch.addcmul(m_, s_, u)), s_
     gen = torch.Generator().manual_seed(int(cfg.seed))
     z_init = torch.randn(S, N, H, D, generator=gen)
     seq_t = torch.tensor(seqs, dtype=torch.long)
@@ -182,12 +194,15 @@ def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tens
     use_fused = fused is not None and dtype == "float32"
 
     def run(z0: torch.Tensor, rows: torch.Tensor, block: list[tuple[int, ...]]):
-        def loss_fn(z: torch.Tensor) -> torch.Tensor:
+        def loss_fn(u: torch.Tensor) -> torch.Tensor:
             with cast():
-                f, r = _batch_terms(z, z_obs, z_goal, rows, feasibility, reward)
+                f, r = _batch_terms(to_z(u), z_obs, z_goal, rows, feasibility, reward)
             return score_terms(f, r, cfg)[1]
-        vg = (lambda z: fused(z, z_obs, z_goal, block, N)) if use_fused else None
-        return adam_optimize(loss_fn, z0, project, cfg.lr, cfg.iterations, value_and_grad=vg)
+
+        def vg(u: torch.Tensor):
+            loss, g = fused(to_z(u), z_obs, z_goal, block, N)
+            return loss, (g if grad_scale is None else g * grad_scale)
+        return adam_optimize(loss_fn, z0, project, cfg.lr, cfg.iterations, value_and_grad=vg if use_fused else None)
 
     t0 = time.perf_counter()
     if cfg.batch_sequences:
@@ -199,6 +214,7 @@ def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tens
         z_all = torch.stack([o.z for o in outs])
         history = torch.stack([o.loss_history for o in outs]).mean(0)
         times = [o.wall_s for o in outs]
+    z_all = to_z(z_all)
     with torch.no_grad(), cast():
         f, r = _batch_terms(z_all.reshape(S * N, H, D), z_obs, z_goal, seq_t.repeat_interleave(N, dim=0),
                             feasibility, reward)
@@ -242,11 +258,20 @@ def plan_with_models(models, obs: torch.Tensor, goal: torch.Tensor, cfg: Planner
         sequences: restrict the search to these tool sequences (ablations); default all.
     """
     obs, goal = obs.reshape(1, *obs.shape[-3:]), goal.reshape(1, *goal.shape[-3:])
+    prior = None
+    if cfg.latent_prior == "data":
+        prior = getattr(models, "latent_prior", None)
+        if prior is None:
+            raise ValueError(f"latent_prior 'data' needs the models' latent prior: "
+                             f"{getattr(models, 'latent_prior_error', None) or 'none loaded'}")
+    elif cfg.latent_prior != "standard":
+        raise ValueError(f"planner latent_prior {cfg.latent_prior!r} must be resolved against the models' run "
+                         f"directory first (diffskill_ros.planning.config.resolve_for_run)")
     fused = FusedHeadsLoss.from_models(models, lambda f, r: score_terms(f, r, cfg)[1]) if cfg.fused else None
     with frozen(models):
         z_obs, z_goal = models.encode(obs)[0], models.encode(goal)[0]
         res = search_plans(models.feasibility_prob, models.reward_value, z_obs, z_goal,
-                           models.config.n_tools, cfg, sequences, fused)
+                           models.config.n_tools, cfg, sequences, fused, prior)
         return rerank_reencoded(models, res, z_obs, z_goal, cfg) if cfg.rerank else res
 
 

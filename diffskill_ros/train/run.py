@@ -21,6 +21,7 @@ from diffskill_ros.models.skill_set import SkillModels, SkillModelsConfig
 from diffskill_ros.models.vae import VAEConfig
 from diffskill_ros.train.bc_stage import train_bc
 from diffskill_ros.train.config import TrainConfig
+from diffskill_ros.train.latent_prior import fit_run_latent_prior
 from diffskill_ros.train.logs import CSV_NAME, RunLogger
 from diffskill_ros.train.plots import plot_loss_curves, plot_vae_grid
 from diffskill_ros.train.prepared import PreparedData
@@ -119,6 +120,8 @@ def train_run(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Trai
             save_checkpoint(run, models, [stage], ds.manifest_digest,
                             extra={"train_config": dataclasses.asdict(cfg), "train_config_by_stage": by_stage,
                                    "metrics": metrics})
+            if stage == "vae":  # where the training images lie in latent space (planner latent_prior='data')
+                metrics.update(fit_run_latent_prior(models, data, run))
             (run / METRICS_JSON).write_text(json.dumps(metrics, indent=1, sort_keys=True))
     finally:
         logger.close()
