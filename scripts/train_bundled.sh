@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Reproduce the bundled models models/<task>/ (checkpoint.json + safetensors, <= 10 MB per task):
+# Reproduce the bundled models models/<task>/ (checkpoint.json + safetensors + latent_prior.json,
+# and planner.json where the task names planner settings; <= 10 MB per task):
 #   1. generate demonstrations by trajectory optimisation (diffskill_ros.generate),
 #   2. train VAE -> skills (policies + feasibility + reward) -> BC (diffskill_ros.train),
 #   3. copy the run's checkpoint files into models/<task>/,
@@ -23,7 +24,11 @@
 # with CONFIGS=0 a dataset holds only these), SKILL_ARGS (more `train --stage skills` flags;
 # default for GatherTransport session 18's "--feas-after-reset-p 0.5 --n-cross-tool-neg 256",
 # none for the other tasks), PLANNER_OBJECTIVE (product|log: written to the bundle's planner.json,
-# which evaluate and planner_node follow; default log for GatherTransport, none otherwise).
+# which evaluate and planner_node follow; default log for GatherTransport and CutRearrange, none
+# otherwise), VAE_BETA (the VAE's KL weight, `train --vae-beta`; default 0.1 for CutRearrange, whose
+# VAE collapses at the reference's 1, docs/RESULTS.md session 20; 1 otherwise), LATENT_PRIOR
+# (standard|data: planner.json's latent_prior, where the planner searches; default data for
+# CutRearrange, none otherwise).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -86,28 +91,43 @@ PY
   # gathered dough, feasibility endpoints after the tool reset, cross-tool negatives, the log planner
   gt=0
   [ "$task" = "GatherTransport" ] && [ "${SYNTHETIC:-0}" != "1" ] && gt=1
+  # CutRearrange (session 21): session 18's recipe, a VAE at KL weight 0.1, the data latent prior
+  cr=0
+  [ "$task" = "CutRearrange" ] && [ "${SYNTHETIC:-0}" != "1" ] && cr=1
   [ -z "${SKILL_BY_STAGE+x}" ] && [ "$gt" = "1" ] && by_stage="scatter=gripper gathered=spatula"
   skill_args=${SKILL_ARGS-}
-  [ -z "${SKILL_ARGS+x}" ] && [ "$gt" = "1" ] && skill_args="--feas-after-reset-p 0.5 --n-cross-tool-neg 256"
+  [ -z "${SKILL_ARGS+x}" ] && [ "$gt$cr" != "00" ] && skill_args="--feas-after-reset-p 0.5 --n-cross-tool-neg 256"
   objective=${PLANNER_OBJECTIVE-}
-  [ -z "${PLANNER_OBJECTIVE+x}" ] && [ "$gt" = "1" ] && objective=log
+  [ -z "${PLANNER_OBJECTIVE+x}" ] && [ "$gt$cr" != "00" ] && objective=log
+  vae_beta=${VAE_BETA-}
+  [ -z "${VAE_BETA+x}" ] && [ "$cr" = "1" ] && vae_beta=0.1
+  latent_prior=${LATENT_PRIOR-}
+  [ -z "${LATENT_PRIOR+x}" ] && [ "$cr" = "1" ] && latent_prior=data
+  VAE_ARGS=()
+  [ -n "$vae_beta" ] && VAE_ARGS=(--vae-beta "$vae_beta")
   STAGE_ARGS=()
   [ -n "$by_stage" ] && read -r -a ITEMS <<< "$by_stage" && STAGE_ARGS=(--skill-by-stage "${ITEMS[@]}")
   SKILL_EXTRA=()
   [ -n "$skill_args" ] && read -r -a SKILL_EXTRA <<< "$skill_args"
   python -m diffskill_ros.train --data "$data" --out "$run" --stage vae --threads "$VAE_THREADS" \
-    --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
+    --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}" "${VAE_ARGS[@]}"
   python -m diffskill_ros.train --data "$data" --out "$run" --stage skills --threads "$THREADS" \
     --reward-relabel-p "$relabel" --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}" \
     "${SKILL_EXTRA[@]}"
   python -m diffskill_ros.train --data "$data" --out "$run" --stage bc --threads "$THREADS" \
     --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
-  # 3. the bundled copy: weights + checkpoint.json (+ metrics for provenance)
+  # 3. the bundled copy: weights + checkpoint.json + latent prior (+ metrics for provenance)
   mkdir -p "models/$task"
-  rm -f "$run/planner.json" "models/$task/planner.json"
-  [ -n "$objective" ] && printf '{"objective": "%s"}\n' "$objective" > "$run/planner.json"
+  rm -f "$run/planner.json" "models/$task/planner.json" "models/$task/latent_prior.json"
+  python - "$run/planner.json" "$objective" "$latent_prior" <<'PY'
+import json, sys
+path, objective, prior = sys.argv[1:]
+settings = {k: v for k, v in (("objective", objective), ("latent_prior", prior)) if v}
+if settings:
+    open(path, "w").write(json.dumps(settings) + "\n")
+PY
   cp "$run"/checkpoint.json "$run"/vae.safetensors "$run"/skills.safetensors "$run"/bc.safetensors \
-     "$run"/metrics.json "models/$task/"
+     "$run"/metrics.json "$run"/latent_prior.json "models/$task/"
   [ -f "$run/planner.json" ] && cp "$run/planner.json" "models/$task/"
   du -sh "models/$task"
   # 4. evaluation on the fixed test split with the bundled models
