@@ -211,7 +211,7 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
                         plan, source = None, f"{source} holds a malformed plan: {exc}"
                 log(f"{cfg.task} {cfg.method} config {i}: " + (f"executing the plan of {source}" if plan is not None
                                                               else f"planning ({source})"))
-            ep = runner.run(conf, plan=plan)
+            ep = runner.run(conf, reuse_plan=plan)
             if plan is not None:
                 ep.plan = {**plan, "reused_from": source}
         if cfg.figure:

@@ -221,8 +221,13 @@ def test_reused_plans_replay_the_episode_and_make_execution_ablations_cheap(tiny
     quiet = dict(configs=2, figure=False, video=False)
     first = run_evaluation(tiny_config(tiny_models, tmp_path / "a", **quiet), log=lambda s: None)
     logs = []
-    again = run_evaluation(tiny_config(tiny_models, tmp_path / "b", reuse_plans=str(tmp_path / "a"), **quiet),
-                           log=logs.append)
+
+    def no_planning(*a, **k):
+        raise AssertionError("planned although the plan was reused")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("diffskill_ros.evaluation.episode.plan_with_models", no_planning)
+        again = run_evaluation(tiny_config(tiny_models, tmp_path / "b", reuse_plans=str(tmp_path / "a"), **quiet),
+                               log=logs.append)
     assert sum("executing the plan of" in m for m in logs) == 2
     for ep, ref in zip(again["episodes"], first["episodes"]):
         assert ep["plan"]["reused_from"].endswith(f"config_{ref['index']}.json")
@@ -235,7 +240,9 @@ def test_reused_plans_replay_the_episode_and_make_execution_ablations_cheap(tiny
                                    reuse_plans=str(tmp_path / "a" / "LiftSpread_diffskill"))
     assert ablation.plan_fingerprint() == base.plan_fingerprint() and ablation.fingerprint() != base.fingerprint()
     logs.clear()
-    run_evaluation(ablation, log=logs.append)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("diffskill_ros.evaluation.episode.plan_with_models", no_planning)
+        run_evaluation(ablation, log=logs.append)
     assert sum("executing the plan of" in m for m in logs) == 2
     # other planner settings plan afresh, and so does a malformed plan
     row0 = tmp_path / "a" / "LiftSpread_diffskill" / "config_0.json"

@@ -148,12 +148,12 @@ class EpisodeRunner:
         return tuple(int(k) for k in rng.integers(0, K, self.H))
 
     # ------------------------------------------------------------------ methods
-    def run(self, configuration, plan: dict[str, Any] | None = None) -> Episode:
+    def run(self, configuration, reuse_plan: dict[str, Any] | None = None) -> Episode:
         """One episode of ``cfg.method`` on ``configuration``.
 
         Args:
             configuration: the task configuration.
-            plan: a planning method's earlier plan for it (a row's ``plan``, checked by
+            reuse_plan: a planning method's earlier plan for it (a row's ``plan``, checked by
                 :func:`check_reused_plan`) to execute instead of planning again.
         """
         t0 = time.perf_counter()
@@ -179,11 +179,12 @@ class EpisodeRunner:
                 policy, tools, goals = models_policy(self.models), list(self.tool_sequence(configuration.index)), \
                     [goal_obs] * self.H
             else:
-                if plan is None:
+                if reuse_plan is None:
                     seqs = None if m == "diffskill" else [self.tool_sequence(configuration.index)]
                     res = plan_with_models(self.models, obs, goal_obs, _with_horizon(cfg.planner, self.H), seqs)
                     plan, tools, latents = plan_summary(res, self.names), list(res.tools), res.latents
                 else:
+                    plan = reuse_plan
                     tools, latents = check_reused_plan(plan, self.H, len(self.names), self.models.config.vae.latent_dim)
                 subgoals = plan_goal_images(self.models, latents, goal, cfg.planner)
                 policy = models_policy(self.models)
