@@ -25,7 +25,7 @@
 # default for GatherTransport session 18's "--feas-after-reset-p 0.5 --n-cross-tool-neg 256",
 # none for the other tasks), PLANNER_OBJECTIVE (product|log: written to the bundle's planner.json,
 # which evaluate and planner_node follow; default log for GatherTransport and CutRearrange, none
-# otherwise), VAE_BETA (the VAE's KL weight, `train --vae-beta`; default 0.1 for CutRearrange, whose
+# otherwise), VAE_BETA (the VAE's KL weight, `train --vae-beta`; default 0.02 for CutRearrange, whose
 # VAE collapses at the reference's 1, docs/RESULTS.md session 20; 1 otherwise), LATENT_PRIOR
 # (standard|data: planner.json's latent_prior, where the planner searches; default data for
 # CutRearrange, none otherwise).
@@ -91,7 +91,7 @@ PY
   # gathered dough, feasibility endpoints after the tool reset, cross-tool negatives, the log planner
   gt=0
   [ "$task" = "GatherTransport" ] && [ "${SYNTHETIC:-0}" != "1" ] && gt=1
-  # CutRearrange (session 21): session 18's recipe, a VAE at KL weight 0.1, the data latent prior
+  # CutRearrange (session 21): session 18's recipe, a VAE at KL weight 0.02, the data latent prior
   cr=0
   [ "$task" = "CutRearrange" ] && [ "${SYNTHETIC:-0}" != "1" ] && cr=1
   [ -z "${SKILL_BY_STAGE+x}" ] && [ "$gt" = "1" ] && by_stage="scatter=gripper gathered=spatula"
@@ -100,7 +100,7 @@ PY
   objective=${PLANNER_OBJECTIVE-}
   [ -z "${PLANNER_OBJECTIVE+x}" ] && [ "$gt$cr" != "00" ] && objective=log
   vae_beta=${VAE_BETA-}
-  [ -z "${VAE_BETA+x}" ] && [ "$cr" = "1" ] && vae_beta=0.1
+  [ -z "${VAE_BETA+x}" ] && [ "$cr" = "1" ] && vae_beta=0.02
   latent_prior=${LATENT_PRIOR-}
   [ -z "${LATENT_PRIOR+x}" ] && [ "$cr" = "1" ] && latent_prior=data
   VAE_ARGS=()

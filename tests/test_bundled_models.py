@@ -1,7 +1,7 @@
 """The committed bundles under models/<task>/ load whole, fit the size budget and match their task.
 
 They are what the README's demo, planner_node, policy_node and `evaluate` load by default, so a
-bundle replaced by hand (scripts/train_bundled.sh copies five files) must still be complete.
+bundle replaced by hand (scripts/train_bundled.sh copies six or seven files) must still be complete.
 """
 
 from pathlib import Path
@@ -32,5 +32,8 @@ def test_bundle_loads_whole_and_matches_its_task(task):
         z = models.encode(torch.zeros(1, models.config.vae.in_channels, 64, 64))
     assert z.shape == (1, models.config.vae.latent_dim) and torch.isfinite(z).all()
     # The planner settings the bundle was validated with, if it names any, are valid.
-    resolved = resolve_for_run(PlannerConfig(objective="auto"), d)
-    assert resolved.objective in ("product", "log")
+    resolved = resolve_for_run(PlannerConfig(objective="auto", latent_prior="auto"), d)
+    assert resolved.objective in ("product", "log") and resolved.latent_prior in ("standard", "data")
+    if resolved.latent_prior == "data":  # then its latent_prior.json belongs to its VAE
+        assert models.latent_prior is not None, models.latent_prior_error
+        assert models.latent_prior.dim == models.config.vae.latent_dim
