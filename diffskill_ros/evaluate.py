@@ -100,17 +100,17 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         rl_run=a.rl_run, reuse_plans=a.reuse_plans)
 
 
-def _read_episode(path: Path, key: str, value: str, configuration: str) -> dict[str, Any] | None:
+def _read_episode(path: Path, configuration: str, fingerprint: str | None = None) -> dict[str, Any] | None:
     """The saved episode at ``path`` (``{"fingerprint", "plan_fingerprint", "configuration", "row"}``)
-    if its ``key`` is ``value`` and it ran on the same configuration (``Configuration.content_sha256``:
-    a generator change can redraw index i), else None."""
+    if it ran on the same configuration (``Configuration.content_sha256``: a generator change can
+    redraw index i) and, where given, with the same ``fingerprint``; else None."""
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
         return None  # absent or unreadable (a kill mid-write leaves only a temp file): rerun it
-    if not isinstance(doc, dict) or doc.get(key) != value or not isinstance(doc.get("row"), dict):
+    if not isinstance(doc, dict) or not isinstance(doc.get("row"), dict) or doc.get("configuration") != configuration:
         return None
-    if doc.get("configuration") != configuration:
+    if fingerprint is not None and doc.get("fingerprint") != fingerprint:
         return None
     return doc
 
@@ -122,9 +122,14 @@ def _reused_plan(cfg, index: int, plan_fingerprint: str, configuration: str) -> 
                  if (d / f"config_{index}.json").exists()), None)
     if path is None:
         return None, f"no config_{index}.json in {root}"
-    doc = _read_episode(path, "plan_fingerprint", plan_fingerprint, configuration)
-    if doc is None or not isinstance(doc["row"].get("plan"), dict):
-        return None, f"{path} was planned with other models or settings, or on another configuration"
+    doc = _read_episode(path, configuration)
+    if doc is None:
+        return None, f"{path} is unreadable or of another configuration"
+    if "plan_fingerprint" not in doc:
+        return None, (f"{path} predates plan fingerprints: rerun its own evaluation command once (it reuses its "
+                      f"episodes and adds them)")
+    if doc["plan_fingerprint"] != plan_fingerprint or not isinstance(doc["row"].get("plan"), dict):
+        return None, f"{path} was planned with other models or planner settings"
     return doc["row"]["plan"], str(path)
 
 
@@ -179,7 +184,7 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
         row_path = media / f"config_{i}.json"
         conf = make_configuration(task, cfg.split, i, cfg.seed, profile=cfg.profile)
         conf_sha = conf.content_sha256()
-        doc = None if fresh else _read_episode(row_path, "fingerprint", fingerprint, conf_sha)
+        doc = None if fresh else _read_episode(row_path, conf_sha, fingerprint)
         if doc is not None:
             row = doc["row"]
             if plan_fp is not None and doc.get("plan_fingerprint") != plan_fp:

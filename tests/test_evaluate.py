@@ -258,7 +258,7 @@ def test_reused_plans_replay_the_episode_and_make_execution_ablations_cheap(tiny
     assert any("malformed plan" in m for m in logs) and sum("executing the plan of" in m for m in logs) == 1
     logs.clear()
     run_evaluation(other, log=logs.append)
-    assert sum("planned with other models or settings" in m for m in logs) == 2
+    assert sum("planned with other models or planner settings" in m for m in logs) == 2
     # an episode saved before plans had fingerprints gets one when it is reused as a finished episode
     row1 = tmp_path / "a" / "LiftSpread_diffskill" / "config_1.json"
     doc = json.loads(row1.read_text())
@@ -267,6 +267,11 @@ def test_reused_plans_replay_the_episode_and_make_execution_ablations_cheap(tiny
     run_evaluation(tiny_config(tiny_models, tmp_path / "a", start=1, configs=1, figure=False, video=False),
                    log=logs.append)
     assert "finished earlier" in logs[0] and json.loads(row1.read_text())["plan_fingerprint"] == base.plan_fingerprint()
+    row1.write_text(json.dumps({k: v for k, v in doc.items() if k != "plan_fingerprint"}))
+    logs.clear()
+    run_evaluation(dataclasses.replace(base, out=str(tmp_path / "f"), start=1, configs=1,
+                                       reuse_plans=str(tmp_path / "a")), log=logs.append)
+    assert any("predates plan fingerprints" in m for m in logs)
     with pytest.raises(ValueError, match="reuse_plans"):
         tiny_config(tiny_models, tmp_path, "bc", reuse_plans=str(tmp_path / "a"))
     assert config_from_args(build_parser().parse_args(["--reuse-plans", "x"])).reuse_plans == "x"

@@ -2,10 +2,10 @@
 
 The planner draws its subgoal seeds from N(0, I) and keeps them in the ball ||z||^2 <= M
 (reference section 5), which assumes that the encoder's means fill the prior. A VAE trained with a
-KL weight below 1 (``train --vae-beta``) does not: CutRearrange's at beta 0.1 spreads its means by
-0.03-0.46 per dimension, at beta 0.02 by 0.1-0.5 around a mean of norm ~3.8, outside the ball of
-M = 8 (docs/RESULTS.md, session 20). Most of what the planner may then choose is a latent no image
-has, where the heads are extrapolating.
+KL weight below 1 (``train --vae-beta``) does not: over CutRearrange's training images, the median
+||z||^2 is 10 at beta 0.1 and 21 at beta 0.02, against M = 8; at beta 1 it is 0.9, with 7 of 8
+dimensions within +-0.14 (docs/RESULTS.md, session 21). Most of what the planner may then choose
+is a latent of no image, where the heads extrapolate.
 
 A :class:`LatentPrior` is the mean and standard deviation, per dimension, of the encoder means of
 the training images. With ``PlannerConfig.latent_prior = 'data'`` the planner optimises
