@@ -3,8 +3,8 @@
 The planner draws its subgoal seeds from N(0, I) and keeps them in the ball ||z||^2 <= M
 (reference section 5), which assumes that the encoder's means fill the prior. A VAE trained with a
 KL weight below 1 (``train --vae-beta``) does not: over CutRearrange's training images, the median
-||z||^2 is 10 at beta 0.1 and 21 at beta 0.02, against M = 8; at beta 1 it is 0.9, with 7 of 8
-dimensions within +-0.14 (docs/RESULTS.md, session 21). Most of what the planner may then choose
+||z||^2 is 10 at beta 0.1 and 21 at beta 0.02, against M = 8; at beta 1 it is 0.9, with a std
+below 0.14 in 7 of 8 dimensions (docs/RESULTS.md, session 21). Most of what the planner may then choose
 is a latent of no image, where the heads extrapolate.
 
 A :class:`LatentPrior` is the mean and standard deviation, per dimension, of the encoder means of
