@@ -188,6 +188,15 @@ def test_mined_negatives_make_the_heads_harder_to_fool(tiny_run, tmp_path):
         # training against it, and the demos' transitions are still told apart.
         assert m2[f"feas_mined/{tool}"] < m[f"feas_mined/{tool}"] - 0.1, (m2, m)
         assert m2[f"feas_acc/{tool}"] > 0.7 and m2[f"feas_acc_pos/{tool}"] > 0.5, m2
+    # Mined (and random) where a latent_prior='data' planner searches: less confidence there.
+    shutil.copytree(root / "run", tmp_path / "run_data")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("diffskill_ros.train.skills_stage.cache_latents", _pca_latents)
+        m3 = train_run(root / "data", tmp_path / "run_data", dataclasses.replace(mined, neg_latent_prior="data"))
+    for tool in ("rolling_pin", "spatula"):
+        # (mining on z does not teach it: on the tiny run it leaves f there at 0.2-0.26, data 0.016)
+        assert m3[f"feas_mined_data/{tool}"] < 0.5 * min(m[f"feas_mined_data/{tool}"], m2[f"feas_mined_data/{tool}"])
+        assert m3[f"feas_acc_pos/{tool}"] > 0.5, m3
 
 
 def test_feasibility_report(tiny_run, capsys):
@@ -401,6 +410,39 @@ def test_mined_negatives_find_where_the_head_is_confident():
     far = _BumpHead(torch.tensor([5.0, 0.0, 0.0, 0.0]))
     _, zg = mine_feasible_pairs(far, z_start, 8, steps=80, lr=0.5, max_sq_norm=8.0, gen=gen)
     torch.testing.assert_close(zg.norm(dim=1), torch.full((8,), 8.0 ** 0.5), atol=1e-3, rtol=0)
+
+
+def test_mined_negatives_search_where_a_data_prior_planner_does():
+    """With a latent prior the mining runs on u = (z - m) / s: a bump at m + s * u_c, outside the
+    ball of z but inside the ball of u, is reached; every mined latent is m + s * u with ||u||^2 <= M."""
+    from diffskill_ros.models.latent_prior import LatentPrior
+    from diffskill_ros.train.mined import mine_feasible_pairs
+    m, s = torch.tensor([4.0, -3.0, 0.0, 2.0]), torch.tensor([0.5, 2.0, 1.0, 0.25])
+    prior = LatentPrior(m, s)
+    c = prior.to_latent(torch.tensor([1.0, 0.5, -1.0, 0.0]))   # ||c||^2 = 30.5 > 8, ||u_c||^2 = 2.25
+    head = _BumpHead(c)
+    z_start = prior.to_latent(torch.randn(5, 4, generator=torch.Generator().manual_seed(0)))
+    zt, zg = mine_feasible_pairs(head, z_start, 40, steps=80, lr=0.5, max_sq_norm=8.0,
+                                 gen=torch.Generator().manual_seed(1), prior=prior)
+    assert torch.sigmoid(head.logits(zt, zg)).min() > 0.95
+    for z in (zt[20:], zg):
+        assert (prior.to_whitened(z).norm(dim=1) ** 2 <= 8.0 + 1e-3).all()
+    # The reference's space cannot get there: it stops on the ball of z, where the head is ~0.
+    _, zg0 = mine_feasible_pairs(head, z_start, 40, steps=80, lr=0.5, max_sq_norm=8.0,
+                                 gen=torch.Generator().manual_seed(1))
+    assert torch.sigmoid(head.logits(zt, zg0)).max() < 0.05
+
+
+def test_data_negatives_need_a_latent_prior():
+    from diffskill_ros.train.skills_stage import negatives_prior
+    with pytest.raises(ValueError, match="neg_latent_prior"):
+        TrainConfig(neg_latent_prior="gaussian")
+
+    class _NoPrior:
+        latent_prior, latent_prior_error = None, "latent_prior.json: not found"
+    with pytest.raises(ValueError, match="latent_prior.json"):
+        negatives_prior(_NoPrior(), TrainConfig(neg_latent_prior="data"))
+    assert negatives_prior(_NoPrior(), TrainConfig()) is None
 
 
 def test_the_vae_stage_fits_the_latent_prior_and_the_cli_refits_it(tiny_run, tmp_path, capsys):

@@ -58,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
                         f"current head (default {d.n_mined_neg}: none)")
     p.add_argument("--mined-steps", type=int, default=d.mined_steps,
                    help=f"Adam steps per mined batch (default {d.mined_steps})")
+    p.add_argument("--neg-latent-prior", choices=("standard", "data"), default=d.neg_latent_prior,
+                   help="where random and mined feasibility negatives are drawn: N(0, I) ('standard', the "
+                        "reference) or the run's latent prior ('data'), as the planner's --latent-prior "
+                        f"searches (default {d.neg_latent_prior})")
     p.add_argument("--reward-relabel-p", type=float, default=d.reward_relabel_p,
                    help="fraction of reward samples whose goal is another demo's, with the Sinkhorn distance "
                         f"recomputed from stored particles (default {d.reward_relabel_p}: own goals only)")
@@ -97,7 +101,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         n_buffer_neg=a.n_buffer_neg, n_random_neg=a.n_random_neg, head_hidden=a.head_hidden,
         policy_strides=a.policy_strides, goal_recon_p=a.goal_recon_p,
         reward_relabel_p=a.reward_relabel_p, feas_after_reset_p=a.feas_after_reset_p,
-        n_cross_tool_neg=a.n_cross_tool_neg, n_mined_neg=a.n_mined_neg, mined_steps=a.mined_steps, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories,
+        n_cross_tool_neg=a.n_cross_tool_neg, n_mined_neg=a.n_mined_neg, mined_steps=a.mined_steps,
+        neg_latent_prior=a.neg_latent_prior, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories,
         skill_by_stage=tuple(a.skill_by_stage or ()), num_threads=a.threads,
         tensorboard=not a.no_tensorboard, progress=not a.no_progress)
 

@@ -43,6 +43,13 @@ class TrainConfig:
             planner's ball ``PlannerConfig.max_sq_norm``); not in the reference. 0 = none.
         mined_steps: Adam steps per mined batch.
         mined_lr: their step size (the planner's 0.5).
+        neg_latent_prior: where the random and mined negatives are drawn, to match the planner's
+            ``PlannerConfig.latent_prior``: 'standard' (the reference) z ~ N(0, I) and the ball on
+            z; 'data' z = m + s * u with u ~ N(0, I) and the ball on u, where m, s are the run's
+            :class:`~diffskill_ros.models.latent_prior.LatentPrior` (``latent_prior.json``). A VAE
+            trained with a low KL weight has its data far outside N(0, I) (CutRearrange at beta
+            0.02: median ||z||^2 = 21 against the ball's 8), so 'standard' negatives miss where a
+            'data' planner searches.
         latent_noise: std of the N(0, std^2) noise on cached latents (0.01).
         goal_recon_p: probability that a policy's training goal is replaced by its VAE
             reconstruction decode(encode(goal)) (not in the reference). At planning time the
@@ -90,6 +97,7 @@ class TrainConfig:
     n_mined_neg: int = 0
     mined_steps: int = 20
     mined_lr: float = 0.5
+    neg_latent_prior: str = "standard"
     latent_noise: float = 0.01
     goal_recon_p: float = 0.0
     reward_relabel_p: float = 0.0
@@ -125,6 +133,8 @@ class TrainConfig:
         if self.n_mined_neg < 0 or self.mined_steps < 1 or self.mined_lr <= 0:
             raise ValueError(f"need n_mined_neg >= 0, mined_steps >= 1, mined_lr > 0; got "
                              f"{self.n_mined_neg}, {self.mined_steps}, {self.mined_lr}")
+        if self.neg_latent_prior not in ("standard", "data"):
+            raise ValueError(f"neg_latent_prior must be 'standard' or 'data', got {self.neg_latent_prior!r}")
         if self.reward_bank_pairs < 0 or self.reward_bank_val_pairs < 0:
             raise ValueError("reward_bank_pairs and reward_bank_val_pairs must be >= 0")
         if self.reward_relabel_p > 0 and self.reward_bank_pairs == 0:

@@ -41,6 +41,7 @@ def fit_run_latent_prior(models, data: PreparedData, run_dir: str | Path) -> dic
     if vae_sha is None:
         raise CheckpointError(f"{Path(run_dir)}: checkpoint.json lists no VAE weights")
     save_latent_prior(run_dir, prior, vae_sha)
+    models.latent_prior, models.latent_prior_error = prior, None  # a run's later stages may use it at once
     return {"latent_prior_std_min": float(prior.std.min()), "latent_prior_std_max": float(prior.std.max()),
             "latent_prior_mean_norm": float(prior.mean.norm()), "latent_prior_n_images": prior.n_images}
 

@@ -17,6 +17,7 @@ import torch
 from torch.nn import functional as F
 from tqdm import tqdm
 
+from diffskill_ros.models.latent_prior import LatentPrior
 from diffskill_ros.models.skill_set import SkillModels
 from diffskill_ros.planning.config import PlannerConfig
 from diffskill_ros.train.config import TrainConfig
@@ -115,9 +116,10 @@ class _Sampler:
 
     def __init__(self, data: PreparedData, cfg: TrainConfig, split: str, rng: np.random.Generator,
                  lat: _Latents, n: int, recon: _Reconstructions | None = None, bank: RewardBank | None = None,
-                 n_mined: int = 0) -> None:
+                 n_mined: int = 0, prior: LatentPrior | None = None) -> None:
         self.data, self.cfg, self.rng, self.lat, self.n, self.recon = data, cfg, rng, lat, n, recon
         self.n_mined = n_mined
+        self.prior = prior  # where random and mined negatives lie (cfg.neg_latent_prior 'data'); None: N(0, I)
         self.bank = bank
         # The bank's draws have their own stream, so runs with and without relabelling see the
         # same policy, feasibility and own-goal batches (only which reward samples are replaced differs).
@@ -157,6 +159,8 @@ class _Sampler:
                                       self.cfg.n_buffer_neg, self.cfg.n_random_neg, self.rng,
                                       self.cfg.feas_after_reset_p)
         zr = torch.randn((2, fb.n_random, self.lat.frames.shape[1]), generator=self.lat.gen)
+        if self.prior is not None:
+            zr = self.prior.to_latent(zr)
         z_t = torch.cat([self.lat.get(fb.frame_t, noisy=noisy), zr[0]])
         z_g = torch.cat([self.lat.get(fb.frame_g, noisy=noisy), zr[1]])
         if self.cfg.n_cross_tool_neg:
@@ -168,7 +172,8 @@ class _Sampler:
             if models is None:
                 raise ValueError("mined negatives need the models")
             zm_t, zm_g = mine_feasible_pairs(models.feasibility[k], z_t[: self.n], self.n_mined, self.cfg.mined_steps,
-                                             self.cfg.mined_lr, PlannerConfig().max_sq_norm, self.lat.gen)
+                                             self.cfg.mined_lr, PlannerConfig().max_sq_norm, self.lat.gen,
+                                             self.prior)
             z_t, z_g = torch.cat([z_t, zm_t]), torch.cat([z_g, zm_g])
         return z_t, z_g
 
@@ -236,6 +241,23 @@ def reward_banks(data: PreparedData, cfg: TrainConfig, run_dir=None) -> tuple[Re
     return train, val
 
 
+def negatives_prior(models: SkillModels, cfg: TrainConfig) -> LatentPrior | None:
+    """The latent prior the random and mined negatives follow (``cfg.neg_latent_prior``), or None
+    for N(0, I).
+
+    Raises:
+        ValueError: 'data' and the models carry no latent prior of their VAE.
+    """
+    if cfg.neg_latent_prior == "standard":
+        return None
+    prior = getattr(models, "latent_prior", None)
+    if prior is None:
+        raise ValueError(f"neg_latent_prior 'data' needs the run's latent prior (latent_prior.json, "
+                         f"python -m diffskill_ros.train.latent_prior): "
+                         f"{getattr(models, 'latent_prior_error', None) or 'none loaded'}")
+    return prior
+
+
 def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logger: RunLogger) -> dict[str, float]:
     """Train policies, feasibility and reward in place (best val weights per module loaded at the end)."""
     bank, val_bank = reward_banks(data, cfg, logger.path.parent)
@@ -247,13 +269,14 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
         zf = torch.cat([zf, encode_images(models, data.after)])
     lat = _Latents(zf, zg, cfg.latent_noise, gen)
     K = data.ds.n_tools
+    prior = negatives_prior(models, cfg)
     train_s = _Sampler(data, cfg, "train", np.random.default_rng([cfg.seed, 3]), lat, cfg.batch_size, recon, bank,
-                       n_mined=cfg.n_mined_neg)
+                       n_mined=cfg.n_mined_neg, prior=prior)
     val_gen = torch.Generator().manual_seed(cfg.seed + 4)
     val_lat = _Latents(zf, zg, 0.0, val_gen)
     # With relabelling on, the reward head is also selected on relabelled held-out pairs.
     val_s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 4]), val_lat, _VAL_N, recon,
-                     val_bank if cfg.reward_relabel_p > 0 else None)
+                     val_bank if cfg.reward_relabel_p > 0 else None, prior=prior)
     val_batches = {**{f"pol{k}": val_s.policy(k) for k in range(K)},
                    **{f"feas{k}": val_s.feasibility(k, noisy=False) for k in range(K)}, "reward": val_s.reward(False)}
     for m in models.vae.parameters():
@@ -325,7 +348,9 @@ def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg:
     held-out trajectories' goals, plus the rank correlation that sequence choice depends on."""
     models.eval()
     noiseless = _Latents(lat.frames, lat.goals, 0.0, torch.Generator().manual_seed(cfg.seed + 5))
-    s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 5]), noiseless, _VAL_N)
+    s = _Sampler(data, cfg, "val", np.random.default_rng([cfg.seed, 5]), noiseless, _VAL_N,
+                 prior=negatives_prior(models, cfg))
+    data_prior = getattr(models, "latent_prior", None)
     out: dict[str, float] = {}
     names = data.ds.action_tools
     for k in range(data.ds.n_tools):
@@ -357,6 +382,10 @@ def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg:
         zm_t, zm_g = mine_feasible_pairs(models.feasibility[k], z_t[:n], 256, 100, 0.5, PlannerConfig().max_sq_norm,
                                          torch.Generator().manual_seed(cfg.seed + 6))
         out[f"feas_mined/{names[k]}"] = float(models.feasibility[k](zm_t, zm_g).mean())
+        if data_prior is not None:  # the same, where a latent_prior='data' planner searches
+            zm_t, zm_g = mine_feasible_pairs(models.feasibility[k], z_t[:n], 256, 100, 0.5, PlannerConfig().max_sq_norm,
+                                             torch.Generator().manual_seed(cfg.seed + 6), data_prior)
+            out[f"feas_mined_data/{names[k]}"] = float(models.feasibility[k](zm_t, zm_g).mean())
     trajs = data.split_trajs("val")
     frames = data.ds.frames_of(trajs)
     z_t, z_g = noiseless.get(frames, noisy=False), noiseless.get(data.ds.traj_of_frame[frames], goals=True, noisy=False)
