@@ -21,7 +21,20 @@ from pathlib import Path
 from typing import Any
 
 from diffskill_ros.evaluation.config import METHOD_NOTES, METHODS, EvalConfig
-from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig
+from diffskill_ros.planning.config import RERANK_AUTO, ExecutorConfig, PlannerConfig
+
+
+def _rerank(text: str) -> int:
+    """--rerank: 'auto' -> RERANK_AUTO, else an int >= 0."""
+    if text == "auto":
+        return RERANK_AUTO
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or an integer >= 0, got {value}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,9 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where the planner searches: N(0, I) and ||z||^2 <= M (standard, the reference), or the "
                          "training images' latent distribution (data: the models' latent_prior.json); default "
                          "auto: the models' planner.json, else standard")
-    ap.add_argument("--rerank", type=int, default=p.rerank,
+    ap.add_argument("--rerank", type=_rerank, default=RERANK_AUTO, metavar="M",
                     help="re-score each sequence's best M seeds at the latents of their decoded subgoal images "
-                         "and choose by that (0 = off, the reference)")
+                         "and choose by that (0 = off, the reference); default auto: the models' planner.json, "
+                         "else 0")
     ap.add_argument("--last-subgoal", default=p.last_subgoal, choices=("decoded", "goal"),
                     help="the last skill's goal image: its decoded subgoal (the reference) or the goal image itself")
     ap.add_argument("--planner-autograd", action="store_true",

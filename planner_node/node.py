@@ -18,6 +18,7 @@ from std_srvs.srv import Trigger
 
 import msgs_adapters as ma
 from diffskill_ros.planning import PlannerConfig, resolve_for_run
+from diffskill_ros.planning.config import RERANK_AUTO
 from msgs_adapters.params import declare_dataclass
 
 COLOR = "camera/camera/color/image_raw"
@@ -37,8 +38,8 @@ class PlannerNodeConfig:
         threads: torch CPU threads (plans depend on it).
         sensor_qos: 'sensor_data' (best effort, the contract) or 'reliable' (lockstep runs).
         camera_frame: frame id of the subgoal images.
-        planner: planner settings (objective and latent_prior 'auto': the models' ``planner.json``,
-            else the reference's product / standard).
+        planner: planner settings (objective and latent_prior 'auto', rerank -1: the models'
+            ``planner.json``, else the reference's product / standard / 0).
     """
 
     task: str = "LiftSpread"
@@ -47,7 +48,8 @@ class PlannerNodeConfig:
     threads: int = 1
     sensor_qos: str = "sensor_data"
     camera_frame: str = "camera_color_optical_frame"
-    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(objective="auto", latent_prior="auto"))
+    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(objective="auto", latent_prior="auto",
+                                                                                  rerank=RERANK_AUTO))
 
 
 class PlannerNode(Node):
@@ -83,7 +85,8 @@ class PlannerNode(Node):
         self.create_service(Trigger, "planner/plan", self.plan_callback)
         self.get_logger().info(f"planner_node ready: {cfg.task}, {self.models.config.n_tools} tools, H {H}, "
                                f"{self.planner_cfg.n_seeds} seeds x {self.planner_cfg.iterations} iterations, "
-                               f"objective {self.planner_cfg.objective}, latent prior {self.planner_cfg.latent_prior}")
+                               f"objective {self.planner_cfg.objective}, latent prior {self.planner_cfg.latent_prior}, "
+                               f"rerank {self.planner_cfg.rerank}")
 
     def image_callback(self, topic: str, msg: Image) -> None:
         """Keep the latest image per topic; maybe plan for a new goal."""

@@ -184,6 +184,33 @@ def test_auto_objective_is_the_run_directorys_planner_json(tmp_path):
     assert got.planner.objective == "auto" and got.planner.n_seeds == 5
 
 
+def test_auto_rerank_is_the_run_directorys_planner_json(tmp_path):
+    from diffskill_ros.evaluate import build_parser, config_from_args
+    from diffskill_ros.planning import resolve_for_run
+    from diffskill_ros.planning.config import RERANK_AUTO
+    auto = PlannerConfig(rerank=RERANK_AUTO)
+    assert resolve_for_run(auto, tmp_path).rerank == 0  # no planner.json: the reference
+    (tmp_path / "planner.json").write_text('{"rerank": 10, "objective": "log"}')
+    r = resolve_for_run(auto, tmp_path)
+    assert (r.rerank, r.objective) == (10, "product")  # only the 'auto' settings are taken
+    assert resolve_for_run(PlannerConfig(rerank=0), tmp_path).rerank == 0  # explicit wins
+    for bad in ('{"rerank": -1}', '{"rerank": 2.5}', '{"rerank": true}', '{"rerank": "10"}'):
+        (tmp_path / "planner.json").write_text(bad)
+        with pytest.raises(ValueError, match="rerank"):
+            resolve_for_run(auto, tmp_path)
+    with pytest.raises(ValueError, match="rerank"):
+        PlannerConfig(rerank=-2)
+    # evaluate's --rerank: 'auto' by default, an explicit M, never negative
+    p = build_parser()
+    assert p.parse_args(["--task", "Lift"]).rerank == RERANK_AUTO
+    assert p.parse_args(["--task", "Lift", "--rerank", "7"]).rerank == 7
+    (tmp_path / "planner.json").write_text('{"rerank": 4}')
+    cfg = config_from_args(p.parse_args(["--task", "Lift", "--models", str(tmp_path), "--out", str(tmp_path / "o")]))
+    assert cfg.planner.rerank == 4
+    with pytest.raises(SystemExit):
+        p.parse_args(["--task", "Lift", "--rerank", "-3"])
+
+
 def test_log_objective_recovers_a_subgoal_whose_feasibility_starts_saturated_at_zero():
     """With the reference's product loss a seed whose first feasibility starts far below the floor
     gets (almost) no gradient toward it; the log objective climbs out and finds the plan."""

@@ -14,10 +14,20 @@ OBJECTIVES = ("product", "log", "auto")
 PLANNER_JSON = "planner.json"
 #: where the planner's seeds and ball live ('auto': the run directory's ``planner.json``).
 LATENT_PRIORS = ("standard", "data", "auto")
-#: the settings ``planner.json`` may name, with their valid values there.
-BUNDLE_SETTINGS = {"objective": ("product", "log"), "latent_prior": ("standard", "data")}
+#: ``PlannerConfig.rerank`` 'auto': the run directory's ``planner.json``, else 0.
+RERANK_AUTO = -1
+#: the settings ``planner.json`` may name, with their valid values there (rerank: an int >= 0).
+BUNDLE_SETTINGS = {"objective": ("product", "log"), "latent_prior": ("standard", "data"), "rerank": "int >= 0"}
 #: what 'auto' means without ``planner.json`` (the reference).
-_REFERENCE = {"objective": "product", "latent_prior": "standard"}
+_REFERENCE = {"objective": "product", "latent_prior": "standard", "rerank": 0}
+#: each setting's 'auto' value in PlannerConfig
+_AUTO = {"objective": "auto", "latent_prior": "auto", "rerank": RERANK_AUTO}
+
+
+def _valid_bundle_value(key: str, value) -> bool:
+    if key == "rerank":
+        return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+    return value in BUNDLE_SETTINGS[key]
 
 
 @dataclass(frozen=True)
@@ -50,7 +60,8 @@ class PlannerConfig:
             same uint8 RGB + depth images the policy gets) and choose by that score. The heads
             are then judged on latents of images they could have seen, not on the optimised
             latents, where (LiftSpread, session 8) the reward head saturated at R >= 0 and every
-            sequence tied. Costs M x K^H x H decodes and encodes.
+            sequence tied. Costs M x K^H x H decodes and encodes. -1 (:data:`RERANK_AUTO`, the
+            entry points' default): the models' ``planner.json``, else 0.
         last_subgoal: what the plan's last skill is given as its goal image: 'decoded' (the
             reference: G(z_H), like every other subgoal) or 'goal' (the goal image itself; z_H is
             optimised toward the goal anyway, and G(z_H) is a blurred copy of it). See
@@ -97,8 +108,8 @@ class PlannerConfig:
             raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'auto', got {self.dtype!r}")
         if self.last_subgoal not in ("decoded", "goal"):
             raise ValueError(f"last_subgoal must be 'decoded' or 'goal', got {self.last_subgoal!r}")
-        if self.rerank < 0:
-            raise ValueError(f"rerank must be >= 0, got {self.rerank}")
+        if self.rerank < RERANK_AUTO:
+            raise ValueError(f"rerank must be >= 0 (or {RERANK_AUTO}, auto), got {self.rerank}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
         if self.latent_prior not in LATENT_PRIORS:
@@ -106,17 +117,18 @@ class PlannerConfig:
 
 
 def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerConfig:
-    """``cfg`` with its 'auto' settings (``objective``, ``latent_prior``) replaced by the run
-    directory's ``planner.json``.
+    """``cfg`` with its 'auto' settings (``objective``, ``latent_prior``, ``rerank``) replaced by
+    the run directory's ``planner.json``.
 
     A bundle can name the planner settings it was validated with (``{"objective": "log"}``,
-    models/GatherTransport); settings the caller chose explicitly win. Without the file, or
-    where it names none, 'auto' means the reference's ('product', 'standard').
+    models/GatherTransport; ``{"rerank": 10}``); settings the caller chose explicitly win.
+    Without the file, or where it names none, 'auto' means the reference's ('product',
+    'standard', 0).
 
     Raises:
         ValueError: ``planner.json`` is not a JSON object of known settings with valid values.
     """
-    auto = [k for k in BUNDLE_SETTINGS if getattr(cfg, k) == "auto"]
+    auto = [k for k in BUNDLE_SETTINGS if getattr(cfg, k) == _AUTO[k]]
     if not auto:
         return cfg
     path = Path(run_dir) / PLANNER_JSON
@@ -130,7 +142,7 @@ def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerCo
             raise ValueError(f"{path}: must be a JSON object with keys among {tuple(BUNDLE_SETTINGS)}, "
                              f"got {bundled!r}")
         for k, v in bundled.items():
-            if v not in BUNDLE_SETTINGS[k]:
+            if not _valid_bundle_value(k, v):
                 raise ValueError(f"{path}: {k} must be one of {BUNDLE_SETTINGS[k]}, got {v!r}")
     return dataclasses.replace(cfg, **{k: bundled.get(k, _REFERENCE[k]) for k in auto})
 

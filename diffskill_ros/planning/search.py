@@ -267,6 +267,9 @@ def plan_with_models(models, obs: torch.Tensor, goal: torch.Tensor, cfg: Planner
     elif cfg.latent_prior != "standard":
         raise ValueError(f"planner latent_prior {cfg.latent_prior!r} must be resolved against the models' run "
                          f"directory first (diffskill_ros.planning.config.resolve_for_run)")
+    if cfg.rerank < 0:
+        raise ValueError(f"planner rerank {cfg.rerank} (auto) must be resolved against the models' run directory "
+                         f"first (diffskill_ros.planning.config.resolve_for_run)")
     fused = FusedHeadsLoss.from_models(models, lambda f, r: score_terms(f, r, cfg)[1]) if cfg.fused else None
     with frozen(models):
         z_obs, z_goal = models.encode(obs)[0], models.encode(goal)[0]
