@@ -28,7 +28,9 @@
 # otherwise), VAE_BETA (the VAE's KL weight, `train --vae-beta`; default 0.02 for CutRearrange, whose
 # VAE collapses at the reference's 1, docs/RESULTS.md session 20; 1 otherwise), LATENT_PRIOR
 # (standard|data: planner.json's latent_prior, where the planner searches; default data for
-# CutRearrange, none otherwise).
+# CutRearrange, none otherwise), PLANNER_RERANK (planner.json's rerank, `evaluate --rerank`: choose
+# among each sequence's best M seeds at the latents of their decoded subgoals; default 10 for
+# CutRearrange, docs/RESULTS.md session 23, none otherwise).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -91,18 +93,22 @@ PY
   # gathered dough, feasibility endpoints after the tool reset, cross-tool negatives, the log planner
   gt=0
   [ "$task" = "GatherTransport" ] && [ "${SYNTHETIC:-0}" != "1" ] && gt=1
-  # CutRearrange (session 21): session 18's recipe, a VAE at KL weight 0.02, the data latent prior
+  # CutRearrange (session 21): session 18's recipe, a VAE at KL weight 0.02, the data latent prior;
+  # session 23: planner-mined feasibility negatives and the rerank
   cr=0
   [ "$task" = "CutRearrange" ] && [ "${SYNTHETIC:-0}" != "1" ] && cr=1
   [ -z "${SKILL_BY_STAGE+x}" ] && [ "$gt" = "1" ] && by_stage="scatter=gripper gathered=spatula"
   skill_args=${SKILL_ARGS-}
   [ -z "${SKILL_ARGS+x}" ] && [ "$gt$cr" != "00" ] && skill_args="--feas-after-reset-p 0.5 --n-cross-tool-neg 256"
+  [ -z "${SKILL_ARGS+x}" ] && [ "$cr" = "1" ] && skill_args="$skill_args --n-mined-neg 256"
   objective=${PLANNER_OBJECTIVE-}
   [ -z "${PLANNER_OBJECTIVE+x}" ] && [ "$gt$cr" != "00" ] && objective=log
   vae_beta=${VAE_BETA-}
   [ -z "${VAE_BETA+x}" ] && [ "$cr" = "1" ] && vae_beta=0.02
   latent_prior=${LATENT_PRIOR-}
   [ -z "${LATENT_PRIOR+x}" ] && [ "$cr" = "1" ] && latent_prior=data
+  rerank=${PLANNER_RERANK-}
+  [ -z "${PLANNER_RERANK+x}" ] && [ "$cr" = "1" ] && rerank=10
   VAE_ARGS=()
   [ -n "$vae_beta" ] && VAE_ARGS=(--vae-beta "$vae_beta")
   STAGE_ARGS=()
@@ -119,10 +125,12 @@ PY
   # 3. the bundled copy: weights + checkpoint.json + latent prior (+ metrics for provenance)
   mkdir -p "models/$task"
   rm -f "$run/planner.json" "models/$task/planner.json" "models/$task/latent_prior.json"
-  python - "$run/planner.json" "$objective" "$latent_prior" <<'PY'
+  python - "$run/planner.json" "$objective" "$latent_prior" "$rerank" <<'PY'
 import json, sys
-path, objective, prior = sys.argv[1:]
+path, objective, prior, rerank = sys.argv[1:]
 settings = {k: v for k, v in (("objective", objective), ("latent_prior", prior)) if v}
+if rerank:
+    settings["rerank"] = int(rerank)
 if settings:
     open(path, "w").write(json.dumps(settings) + "\n")
 PY
