@@ -308,7 +308,7 @@ def test_rerank_scores_the_re_encoded_subgoal_images():
             assert float(score_terms(f, r, PlannerConfig())[0][0]) == pytest.approx(s.score, rel=1e-3)
     assert "search_score" in res.summary(["rolling_pin", "spatula"])["sequences"][0]
     with pytest.raises(ValueError, match="rerank"):
-        PlannerConfig(rerank=-1)
+        PlannerConfig(rerank=-2)
 
 
 def test_last_subgoal_goal_hands_the_last_skill_the_goal_image_itself():

@@ -30,7 +30,8 @@ class TrainConfig:
         hindsight_p: probability of relabelling a policy goal (0.5).
         n_buffer_neg: feasibility negatives from other trajectories per tool and step
             (reference script 2048; smaller default for CPU).
-        n_random_neg: feasibility negatives from N(0, I) latent pairs per tool and step.
+        n_random_neg: feasibility negatives from N(0, I) latent pairs per tool and step (or the
+            latent prior, ``neg_latent_prior``).
         feas_after_reset_p: share of feasibility pair endpoints (positives and buffer negatives)
             that are a demo's observation after its tool reset instead of one of its frames (not
             in the reference; ``train.sampling.sample_feasibility_batch``). A plan's subgoal is
