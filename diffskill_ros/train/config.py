@@ -49,8 +49,10 @@ class TrainConfig:
             z; 'data' z = m + s * u with u ~ N(0, I) and the ball on u, where m, s are the run's
             :class:`~diffskill_ros.models.latent_prior.LatentPrior` (``latent_prior.json``). A VAE
             trained with a low KL weight has its data far outside N(0, I) (CutRearrange at beta
-            0.02: median ||z||^2 = 21 against the ball's 8), so 'standard' negatives miss where a
-            'data' planner searches.
+            0.02: median ||z||^2 = 21 against the ball's 8), so 'standard' negatives miss much of
+            where a 'data' planner searches. Measured worse there all the same (docs/RESULTS.md,
+            session 23): inside the data's region the miner also finds real transitions, and the
+            heads lose their positives.
         latent_noise: std of the N(0, std^2) noise on cached latents (0.01).
         goal_recon_p: probability that a policy's training goal is replaced by its VAE
             reconstruction decode(encode(goal)) (not in the reference). At planning time the
