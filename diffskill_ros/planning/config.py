@@ -17,7 +17,7 @@ LATENT_PRIORS = ("standard", "data", "auto")
 #: ``PlannerConfig.rerank`` 'auto': the run directory's ``planner.json``, else 0.
 RERANK_AUTO = -1
 #: the settings ``planner.json`` may name, with their valid values there (rerank: an int >= 0).
-BUNDLE_SETTINGS = {"objective": ("product", "log"), "latent_prior": ("standard", "data"), "rerank": "int >= 0"}
+BUNDLE_SETTINGS = {"objective": ("product", "log"), "latent_prior": ("standard", "data"), "rerank": "an integer >= 0"}
 #: what 'auto' means without ``planner.json`` (the reference).
 _REFERENCE = {"objective": "product", "latent_prior": "standard", "rerank": 0}
 #: each setting's 'auto' value in PlannerConfig
@@ -143,7 +143,9 @@ def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerCo
                              f"got {bundled!r}")
         for k, v in bundled.items():
             if not _valid_bundle_value(k, v):
-                raise ValueError(f"{path}: {k} must be one of {BUNDLE_SETTINGS[k]}, got {v!r}")
+                allowed = BUNDLE_SETTINGS[k]
+                raise ValueError(f"{path}: {k} must be {allowed if isinstance(allowed, str) else f'one of {allowed}'}, "
+                                 f"got {v!r}")
     return dataclasses.replace(cfg, **{k: bundled.get(k, _REFERENCE[k]) for k in auto})
 
 
