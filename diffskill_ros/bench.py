@@ -5,8 +5,10 @@ Each capability has one benchmark that prints its figures (and one JSON line wit
 - ``sim``: forward ms per action step, ns per particle-substep forward (env.step, and the MPM
   kernel alone) and backward, render ms per frame, forward+backward seconds of a 50-step horizon,
   peak memory, kernel compile times (cold in a fresh cache, and cached), per task at the CPU profile.
-  Forward and rollout times are the best of ``--repeats`` runs (a shared machine varies by tens of
-  percent from one minute to the next); ``cpu_reference_ms`` (a fixed pure-Python loop) puts
+  Rollout times are the best of ``--repeats`` runs and forward times the best of 5x as many (a
+  shared machine varies by tens of percent from one minute to the next, and a 20-step forward run
+  takes ~50 ms: more of them cost little and find a quiet moment more surely; their median is
+  reported too); ``cpu_reference_ms`` (a fixed pure-Python loop) puts
   figures from different machines on one scale.
 - ``render``, ``trajopt``, ``train``, ``gym``, ``ros``, ``planner``, ``policy``: delegate to the
   owning package's bench function (each reports its own figures).
@@ -81,8 +83,8 @@ def cpu_reference_ms(repeats: int = 5) -> float:
 
 def bench_sim(task_name: str = "LiftSpread", profile: str = "cpu", steps: int = 20, horizon: int = 50,
               compile_times: bool = True, repeats: int = 3) -> dict[str, Any]:
-    """Simulator figures for one task (see module docstring); forward (env.step and kernel, ``steps``
-    action steps each) and rollout times are the best of ``repeats`` runs."""
+    """Simulator figures for one task (see module docstring); forward times (env.step and kernel,
+    ``steps`` action steps each) are the best of ``5 * repeats`` runs, rollout times of ``repeats``."""
     import taichi as ti
     import torch
 
@@ -104,7 +106,7 @@ def bench_sim(task_name: str = "LiftSpread", profile: str = "cpu", steps: int = 
     poses = env.rig.step(env._tools, np.zeros(env.action_dim))[:2]
     solver.advance(*poses)
     fwd_runs, kernel_runs = [], []
-    for _ in range(repeats):  # the same `steps` actions from the same state each time
+    for _ in range(5 * repeats):  # the same `steps` actions from the same state each time
         env.set_state(start)
         ti.sync()
         t = time.perf_counter()
@@ -153,6 +155,8 @@ def bench_sim(task_name: str = "LiftSpread", profile: str = "cpu", steps: int = 
         "forward_ms_per_step": fwd_step * 1e3,
         "forward_ns_per_particle_substep": fwd_step / (n * S) * 1e9,
         "forward_kernel_ns_per_particle_substep": kernel_step / (n * S) * 1e9,
+        "forward_repeats": len(fwd_runs),
+        "forward_ns_per_particle_substep_median": float(np.median(fwd_runs)) / (n * S) * 1e9,
         "backward_ns_per_particle_substep": t_bwd / horizon / (n * S) * 1e9,
         "backward_over_forward": t_bwd / t_fwd,
         "horizon": horizon, "rollout_repeats": repeats, "rollout_forward_s": t_fwd, "rollout_backward_s": t_bwd,
@@ -207,9 +211,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", default="LiftSpread", help="task name, or 'all' (sim, trajopt)")
     ap.add_argument("--profile", default="cpu", help="simulation profile (sim)")
     ap.add_argument("--no-compile", action="store_true", help="skip the cold/cached compile measurement (sim)")
-    ap.add_argument("--repeats", type=int, default=3, help="runs of each timing (20 env.steps, 50-step rollouts), the best reported (sim)")
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each 50-step rollout timing, the best reported; 5x as many 20-step forward runs (sim)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (planner, policy; default 1)")
-    ap.add_argument("--models", default=None, help="trained models directory (planner, policy; default untrained "
+    ap.add_argument("--models", default=None, help="trained models directory (planner, policy; the planner then runs with "
+                                                     "its planner.json settings, as planner_node does; default untrained "
                                                      "heads of the task's layout: timing does not depend on weights)")
     ap.add_argument("--autograd", action="store_true",
                     help="planner: time the autograd path instead of the fused loss-and-gradient (PlannerConfig.fused)")

@@ -38,3 +38,18 @@ def test_bundle_loads_whole_and_matches_its_task(task):
     if resolved.latent_prior == "data":  # then its latent_prior.json belongs to its VAE
         assert models.latent_prior is not None, models.latent_prior_error
         assert models.latent_prior.dim == models.config.vae.latent_dim
+
+
+def test_bench_planner_times_what_the_bundle_runs():
+    """``bench planner --models D`` applies D's planner.json (planner_node's settings), the
+    reference's without ``--models``."""
+    import json
+
+    from diffskill_ros.planning import bench_planner
+    d = ROOT / "models" / "CutRearrange"
+    named = json.loads((d / "planner.json").read_text())
+    r = bench_planner("CutRearrange", str(d), n_seeds=12, iterations=2, dtype="float32")
+    for k, v in named.items():
+        assert r[k] == v, (k, r[k], v)
+    ref = bench_planner("CutRearrange", None, n_seeds=12, iterations=2, dtype="float32")
+    assert (ref["objective"], ref["latent_prior"], ref["rerank"]) == ("product", "standard", 0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -30,7 +31,9 @@ def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_see
     Args:
         task: task name (tool count and default horizon); models are untrained unless
             ``models_dir`` is given (timing does not depend on the weights).
-        models_dir: a training run directory to time instead.
+        models_dir: a training run directory to time instead, with the planner settings its
+            ``planner.json`` names (objective, latent prior, rerank), as planner_node and
+            ``evaluate`` run it; without it, the reference's.
         n_seeds, iterations: planner settings (reference 1000 x 500).
         threads: torch CPU threads.
         dtype: planner precision ('auto', 'float32', 'bfloat16').
@@ -38,9 +41,10 @@ def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_see
         fused: PlannerConfig.fused (False times the autograd path).
 
     Returns:
-        Figures: seconds per tool sequence, total, Adam steps per second, the precision used.
+        Figures: seconds per tool sequence (its share of the search plus the rerank), total,
+        Adam steps per second, the precision and the bundle settings used.
     """
-    from diffskill_ros.planning.config import PlannerConfig
+    from diffskill_ros.planning.config import RERANK_AUTO, PlannerConfig, resolve_for_run
     from diffskill_ros.planning.search import plan_with_models
     from diffskill_ros.tasks import load_task
 
@@ -48,14 +52,18 @@ def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_see
     models = _models(task, models_dir)
     H = horizon or load_task(task).num_stages
     cfg = PlannerConfig(horizon=H, n_seeds=n_seeds, iterations=iterations, dtype=dtype, fused=fused)
+    if models_dir:  # what planner_node runs with this bundle
+        auto = dataclasses.replace(cfg, objective="auto", latent_prior="auto", rerank=RERANK_AUTO)
+        cfg = resolve_for_run(auto, models_dir)
     g = torch.Generator().manual_seed(0)
     obs, goal = torch.rand(1, 4, 64, 64, generator=g), torch.rand(1, 4, 64, 64, generator=g)
-    plan_with_models(models, obs, goal, PlannerConfig(horizon=H, n_seeds=8, iterations=2, dtype=dtype, fused=fused))
+    plan_with_models(models, obs, goal, dataclasses.replace(cfg, n_seeds=max(8, cfg.rerank), iterations=2))
     res = plan_with_models(models, obs, goal, cfg)
     S = len(res.sequences)
     return {"task": task, "n_tools": models.config.n_tools, "horizon": H, "sequences": S, "n_seeds": n_seeds,
             "iterations": iterations, "threads": threads, "dtype": res.dtype,
             "gradients": "fused" if fused and res.dtype == "float32" else "autograd",
+            "objective": cfg.objective, "latent_prior": cfg.latent_prior, "rerank": cfg.rerank,
             "planning_s_per_sequence": res.time_per_sequence_s, "planning_s_total": res.planning_time_s,
             "seed_steps_per_s": S * n_seeds * iterations / res.planning_time_s,
             "head_hidden": list(models.config.head.hidden), "target_s_per_sequence": 10.0}
