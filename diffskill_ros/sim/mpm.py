@@ -182,8 +182,10 @@ class MPMSolver:
         self.V = mat3(3, 3, real, shape=(S, cap), needs_grad=True)
         self.sig = vec(3, real, shape=(S, cap), needs_grad=True)
         self.affine = mat3(3, 3, real, shape=(S, cap), needs_grad=True)  # stress + m C
-        self.grid_mv = vec(3, real, shape=(S,) + gshape, needs_grad=True)  # momentum
-        self.grid_m = ti.field(real, shape=(S,) + gshape, needs_grad=True)
+        # Momentum (kg m/s, components 0-2) and mass (kg, component 3) in one 4-vector per node:
+        # P2G's 27 read-modify-writes per particle then touch one 16-byte slot, not two arrays
+        # (the scatter alone measured 55 -> 33 ns per particle).
+        self.grid_mm = vec(4, real, shape=(S,) + gshape, needs_grad=True)
         self.grid_v = vec(3, real, shape=(S,) + gshape, needs_grad=True)   # updated velocity
         # Per substep, the node box [lo, hi) that P2G touches. Grid work (clear, update, zeroing
         # grads) is restricted to it: the dough covers a few percent of the scene grid.
@@ -408,8 +410,7 @@ class MPMSolver:
 
     @ti.func
     def _clear_grid_at(self, s, I):
-        self.grid_mv[s, I] = ti.Vector([0.0, 0.0, 0.0])
-        self.grid_m[s, I] = 0.0
+        self.grid_mm[s, I] = ti.Vector([0.0, 0.0, 0.0, 0.0])
 
     @ti.kernel
     def clear_grid(self, s: ti.i32):
@@ -443,8 +444,8 @@ class MPMSolver:
                 for k in ti.static(range(3)):
                     weight = wij * w[k][2]
                     node = base + ti.Vector([i, j, k])
-                    self.grid_mv[s, node] += weight * (bij + ti.static(float(k)) * a2)
-                    self.grid_m[s, node] += weight * self._p_mass
+                    dmv = weight * (bij + ti.static(float(k)) * a2)
+                    self.grid_mm[s, node] += ti.Vector([dmv[0], dmv[1], dmv[2], weight * self._p_mass])
 
     @ti.kernel
     def p2g(self, s: ti.i32, n: ti.i32):
@@ -511,14 +512,15 @@ class MPMSolver:
     def _mass_diff(self, s, I, d: ti.template()):
         """Central difference of grid mass along axis d (clamped at the grid border), unscaled."""
         e = ti.Vector.unit(3, d, ti.i32)
-        return self.grid_m[s, ti.min(I + e, ti.Vector(self._shape) - 1)] - self.grid_m[s, ti.max(I - e, 0)]
+        return self.grid_mm[s, ti.min(I + e, ti.Vector(self._shape) - 1)][3] - self.grid_mm[s, ti.max(I - e, 0)][3]
 
     @ti.func
     def _grid_op_at(self, s, I):
-        m = self.grid_m[s, I]
+        mm = self.grid_mm[s, I]
+        m = mm[3]
         v_out = ti.Vector([0.0, 0.0, 0.0])
         if m > 1e-12:
-            v = self.grid_mv[s, I] / m + self._dt * ti.Vector(self._gravity)
+            v = ti.Vector([mm[0], mm[1], mm[2]]) / m + self._dt * ti.Vector(self._gravity)
             xw = ti.Vector(self._origin) + ti.cast(I, self.real) * self._dx
             grad_m = ti.Vector([self._mass_diff(s, I, 0), self._mass_diff(s, I, 1), self._mass_diff(s, I, 2)])
             for c in ti.static(range(self.K)):
@@ -865,11 +867,12 @@ class MPMSolver:
                 for k in range(3):
                     fk = ti.cast(k, self.real)
                     node = base + ti.Vector([i, j, k])
-                    gmv = self.grid_mv.grad[s, node]
+                    gmm = self.grid_mm.grad[s, node]
+                    gmv = ti.Vector([gmm[0], gmm[1], gmm[2]])
                     wg = (wij * W[k, 2]) * gmv
                     sij += wg
                     m2 += fk * wg
-                    q = gmv.dot(uij + fk * a2) + self.grid_m.grad[s, node] * self._p_mass
+                    q = gmv.dot(uij + fk * a2) + gmm[3] * self._p_mass
                     qw += W[k, 2] * q
                     qd += dW[k, 2] * q
                 si += sij
@@ -1064,16 +1067,17 @@ class MPMSolver:
 
     @ti.func
     def _grid_op_grad_at(self, s, I):
-        """Adjoint of :meth:`_grid_op_at`: grid_v.grad[s, I] -> grid_mv.grad, grid_m.grad, collider grads.
+        """Adjoint of :meth:`_grid_op_at`: grid_v.grad[s, I] -> grid_mm.grad, collider grads.
 
         Hand-written (it was Taichi autodiff): the autodiff kernel cost ~10x its forward and a
         large part of the backward compile. The contact normal's mass-gradient flip is a
         branch (no gradient), as in the forward.
         """
-        m = self.grid_m[s, I]
+        mm = self.grid_mm[s, I]
+        m = mm[3]
         g = self.grid_v.grad[s, I]
         if m > 1e-12 and g.norm_sqr() > 0:  # nothing flows back from a zero cotangent
-            mv = self.grid_mv[s, I]
+            mv = ti.Vector([mm[0], mm[1], mm[2]])
             v = mv / m + self._dt * ti.Vector(self._gravity)
             xw = ti.Vector(self._origin) + ti.cast(I, self.real) * self._dx
             grad_m = ti.Vector([self._mass_diff(s, I, 0), self._mass_diff(s, I, 1), self._mass_diff(s, I, 2)])
@@ -1119,8 +1123,8 @@ class MPMSolver:
                 c = ti.static(self.K - 1 - cc)
                 g = self._collide_vjp(s, c, xw, ti.Vector([vin[c, 0], vin[c, 1], vin[c, 2]]), grad_m, g)
             # v = mv / m + dt gravity
-            self.grid_mv.grad[s, I] += g / m
-            self.grid_m.grad[s, I] -= g.dot(mv) / (m * m)
+            g_mv = g / m
+            self.grid_mm.grad[s, I] += ti.Vector([g_mv[0], g_mv[1], g_mv[2], -g.dot(mv) / (m * m)])
 
     @ti.kernel
     def grid_grad(self, s: ti.i32):
@@ -1159,9 +1163,8 @@ class MPMSolver:
                 for j in range(lo[1], hi[1]):
                     for k in range(lo[2], hi[2]):
                         I = ti.Vector([i, j, k])
-                        self.grid_mv.grad[s, I] = ti.Vector([0.0, 0.0, 0.0])
+                        self.grid_mm.grad[s, I] = ti.Vector([0.0, 0.0, 0.0, 0.0])
                         self.grid_v.grad[s, I] = ti.Vector([0.0, 0.0, 0.0])
-                        self.grid_m.grad[s, I] = 0.0
         ti.loop_config(serialize=self._serial)
         for f, c in ti.ndrange(self.S + 1, self.col_pos.shape[1]):
             self.col_pos.grad[f, c] = ti.Vector([0.0, 0.0, 0.0])

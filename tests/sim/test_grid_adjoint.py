@@ -24,14 +24,13 @@ def ball(center, radius, n, seed=0):
 
 def grads_after(solver, s, seed_g, kernel):
     """Seed grid_v.grad[s], zero the accumulators, run ``kernel(s)``; return what it accumulated."""
-    solver.grid_mv.grad.fill(0)
-    solver.grid_m.grad.fill(0)
+    solver.grid_mm.grad.fill(0)
     solver.col_pos.grad.fill(0)
     solver.col_quat.grad.fill(0)
     solver.grid_v.grad.from_numpy(seed_g)
     kernel(s)
     return {name: getattr(solver, name).grad.to_numpy()
-            for name in ("grid_mv", "grid_m", "col_pos", "col_quat")}
+            for name in ("grid_mm", "col_pos", "col_quat")}
 
 
 def compare(env, actions, substeps):

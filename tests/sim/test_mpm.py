@@ -51,7 +51,7 @@ def test_grid_mass_equals_particle_mass(env):
     env.step(np.zeros(env.action_dim))
     s = env.solver
     lo, hi = s.grid_box(0)
-    grid_mass = s.grid_m.to_numpy()[0, lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].sum()
+    grid_mass = s.grid_mm.to_numpy()[0, lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2], 3].sum()
     assert grid_mass == pytest.approx(env.n_particles * s._p_mass, rel=1e-9)  # B-splines partition unity
     assert env.particles().shape == (300, 3)
 
