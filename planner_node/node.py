@@ -18,7 +18,7 @@ from std_srvs.srv import Trigger
 
 import msgs_adapters as ma
 from diffskill_ros.planning import PlannerConfig, resolve_for_run
-from diffskill_ros.planning.config import RERANK_AUTO
+from diffskill_ros.planning.config import bundle_auto
 from msgs_adapters.params import declare_dataclass
 
 COLOR = "camera/camera/color/image_raw"
@@ -48,8 +48,7 @@ class PlannerNodeConfig:
     threads: int = 1
     sensor_qos: str = "sensor_data"
     camera_frame: str = "camera_color_optical_frame"
-    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(objective="auto", latent_prior="auto",
-                                                                                  rerank=RERANK_AUTO))
+    planner: PlannerConfig = field(default_factory=bundle_auto)
 
 
 class PlannerNode(Node):

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from diffskill_ros.models import load_skill_models
-from diffskill_ros.planning.config import RERANK_AUTO, PlannerConfig, resolve_for_run
+from diffskill_ros.planning.config import bundle_auto, resolve_for_run
 from diffskill_ros.tasks import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,7 +32,7 @@ def test_bundle_loads_whole_and_matches_its_task(task):
         z = models.encode(torch.zeros(1, models.config.vae.in_channels, 64, 64))
     assert z.shape == (1, models.config.vae.latent_dim) and torch.isfinite(z).all()
     # The planner settings the bundle was validated with, if it names any, are valid.
-    resolved = resolve_for_run(PlannerConfig(objective="auto", latent_prior="auto", rerank=RERANK_AUTO), d)
+    resolved = resolve_for_run(bundle_auto(), d)
     assert resolved.objective in ("product", "log") and resolved.latent_prior in ("standard", "data")
     assert resolved.rerank >= 0
     if resolved.latent_prior == "data":  # then its latent_prior.json belongs to its VAE

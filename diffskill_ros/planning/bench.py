@@ -44,7 +44,7 @@ def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_see
         Figures: seconds per tool sequence (its share of the search plus the rerank), total,
         Adam steps per second, the precision and the bundle settings used.
     """
-    from diffskill_ros.planning.config import RERANK_AUTO, PlannerConfig, resolve_for_run
+    from diffskill_ros.planning.config import PlannerConfig, bundle_auto, resolve_for_run
     from diffskill_ros.planning.search import plan_with_models
     from diffskill_ros.tasks import load_task
 
@@ -53,11 +53,10 @@ def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_see
     H = horizon or load_task(task).num_stages
     cfg = PlannerConfig(horizon=H, n_seeds=n_seeds, iterations=iterations, dtype=dtype, fused=fused)
     if models_dir:  # what planner_node runs with this bundle
-        auto = dataclasses.replace(cfg, objective="auto", latent_prior="auto", rerank=RERANK_AUTO)
-        cfg = resolve_for_run(auto, models_dir)
+        cfg = resolve_for_run(bundle_auto(cfg), models_dir)
     g = torch.Generator().manual_seed(0)
     obs, goal = torch.rand(1, 4, 64, 64, generator=g), torch.rand(1, 4, 64, 64, generator=g)
-    plan_with_models(models, obs, goal, dataclasses.replace(cfg, n_seeds=max(8, cfg.rerank), iterations=2))
+    plan_with_models(models, obs, goal, dataclasses.replace(cfg, n_seeds=8, iterations=2))
     res = plan_with_models(models, obs, goal, cfg)
     S = len(res.sequences)
     return {"task": task, "n_tools": models.config.n_tools, "horizon": H, "sequences": S, "n_seeds": n_seeds,

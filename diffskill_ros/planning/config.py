@@ -116,6 +116,12 @@ class PlannerConfig:
             raise ValueError(f"latent_prior must be one of {LATENT_PRIORS}, got {self.latent_prior!r}")
 
 
+def bundle_auto(cfg: PlannerConfig | None = None) -> PlannerConfig:
+    """``cfg`` (default ``PlannerConfig()``) with every setting a bundle may name set to 'auto',
+    for :func:`resolve_for_run` to fill from ``planner.json`` (what planner_node runs)."""
+    return dataclasses.replace(cfg or PlannerConfig(), **_AUTO)
+
+
 def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerConfig:
     """``cfg`` with its 'auto' settings (``objective``, ``latent_prior``, ``rerank``) replaced by
     the run directory's ``planner.json``.

@@ -98,6 +98,12 @@ def _bspline(fx):
 
 
 @ti.func
+def _xyz(v):
+    """The first three components of a 4-vector (a grid node's momentum, without its mass)."""
+    return ti.Vector([v[0], v[1], v[2]])
+
+
+@ti.func
 def _columns(A):
     """The three columns of a 3x3 matrix, as vectors."""
     return (ti.Vector([A[0, 0], A[1, 0], A[2, 0]]), ti.Vector([A[0, 1], A[1, 1], A[2, 1]]),
@@ -520,7 +526,7 @@ class MPMSolver:
         m = mm[3]
         v_out = ti.Vector([0.0, 0.0, 0.0])
         if m > 1e-12:
-            v = ti.Vector([mm[0], mm[1], mm[2]]) / m + self._dt * ti.Vector(self._gravity)
+            v = _xyz(mm) / m + self._dt * ti.Vector(self._gravity)
             xw = ti.Vector(self._origin) + ti.cast(I, self.real) * self._dx
             grad_m = ti.Vector([self._mass_diff(s, I, 0), self._mass_diff(s, I, 1), self._mass_diff(s, I, 2)])
             for c in ti.static(range(self.K)):
@@ -868,7 +874,7 @@ class MPMSolver:
                     fk = ti.cast(k, self.real)
                     node = base + ti.Vector([i, j, k])
                     gmm = self.grid_mm.grad[s, node]
-                    gmv = ti.Vector([gmm[0], gmm[1], gmm[2]])
+                    gmv = _xyz(gmm)
                     wg = (wij * W[k, 2]) * gmv
                     sij += wg
                     m2 += fk * wg
@@ -1077,7 +1083,7 @@ class MPMSolver:
         m = mm[3]
         g = self.grid_v.grad[s, I]
         if m > 1e-12 and g.norm_sqr() > 0:  # nothing flows back from a zero cotangent
-            mv = ti.Vector([mm[0], mm[1], mm[2]])
+            mv = _xyz(mm)
             v = mv / m + self._dt * ti.Vector(self._gravity)
             xw = ti.Vector(self._origin) + ti.cast(I, self.real) * self._dx
             grad_m = ti.Vector([self._mass_diff(s, I, 0), self._mass_diff(s, I, 1), self._mass_diff(s, I, 2)])
