@@ -297,3 +297,59 @@ def test_stages_choose_the_configurations_and_a_bad_stage_leaves_no_directory(tm
     assert cli_main(["--task", "Lift", "--configs", "1", "--profile", "tiny", "--out", str(bad),
                      "--stages", "board_sphere->flat_box"]) == 2
     assert "no configuration has stage" in capsys.readouterr().err and not bad.exists()
+
+
+def test_chain_demos_start_where_the_earlier_skill_left_the_dough(tmp_path, monkeypatch):
+    """``after``: the rolling pin's demo starts from the spatula demo's end state after the
+    executor's tool reset, not from the configuration's own start."""
+    import diffskill_ros.generate.jobs as jobs
+    from diffskill_ros.generate.jobs import demo_inputs_hash
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import make_configuration
+    out = tmp_path / "ds"
+    gen = lambda **kw: generate("LiftSpread", 1, out, workers=0, profile="tiny", iterations=1, progress=False,
+                                horizon=H, log=lambda s: None, start=0, stages=["spatula_sphere->flat_box"], **kw)
+    with pytest.raises(FileNotFoundError, match="make them first"):
+        gen(skills=["rolling_pin"], after="spatula")
+    with pytest.raises(ValueError, match="another one"):
+        gen(skills=["spatula", "rolling_pin"], after="spatula")
+    assert gen(skills=["spatula"])["done"] == 1
+    s = gen(skills=["rolling_pin"], after="spatula")
+    assert s["done"] == 1, s["errors"]
+    (spat,) = out.glob("*_spatula.npz")
+    (chain,) = out.glob("*_rolling_pin-after-spatula.npz")
+    a, c = read_trajectory(spat), read_trajectory(chain)
+    assert c.meta.skill == "rolling_pin" and c.meta.config_index == a.meta.config_index
+    base = make_configuration(load_task("LiftSpread"), "train", a.meta.config_index, 0, "tiny")
+    assert c.meta.extra["stage"] == "after_spatula->" + base.stage.split("->")[1]
+    assert c.meta.extra["after_file"] == spat.name
+    assert c.meta.extra["after_replay_error_m"] <= 1e-6  # same process: the replay is the recording
+    # The chain's start is the documented procedure: replay the spatula demo from its settled start,
+    # teleport the tools home, settle for the executor's zero steps.
+    from dataclasses import replace
+
+    from diffskill_ros.planning.config import ExecutorConfig
+    from diffskill_ros.trajopt.optimizer import settle
+    job = jobs.Job("LiftSpread", "train", a.meta.config_index, 0, "rolling_pin", "tiny", "fast", 1, str(out),
+                   horizon=H, after="spatula")
+    env = jobs.get_env("LiftSpread", "tiny")
+    env.reset(base)
+    settle(env, a.meta.extra["settle_steps"])
+    for act in a.actions:
+        env.step(act.astype(np.float64))
+    np.testing.assert_array_equal(env.particles(), a.particles[-1])
+    env.reset_tools()
+    settle(env, ExecutorConfig().zero_steps)
+    x = env.particles()
+    conf, info = jobs.chain_configuration(env, job, base)
+    np.testing.assert_allclose(conf.init_particles, x, atol=1e-6)
+    assert float(np.abs(x - base.init_particles).max()) > 1e-3
+    np.testing.assert_array_equal(conf.goal_particles, base.goal_particles)
+    # Its inputs hash names the earlier demo; a plain pin demo of the configuration is another job.
+    assert c.meta.extra["demo_inputs_hash"] == demo_inputs_hash(job) != demo_inputs_hash(replace(job, after=None))
+    assert gen(skills=["rolling_pin"], after="spatula")["skipped"] == 1  # resumes
+    # A replay that does not reproduce the earlier demo is refused (other simulator code).
+    chain.unlink()
+    monkeypatch.setattr(jobs, "MAX_REPLAY_ERROR_M", -1.0)
+    s = gen(skills=["rolling_pin"], after="spatula")
+    assert s["failed"] == 1 and "other simulator code" in next(iter(s["errors"].values()))

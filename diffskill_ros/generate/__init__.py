@@ -41,17 +41,18 @@ def plan_jobs(task: str, configs: int, skills: Sequence[str], out: str, profile:
               iterations: int | None = None, split: str = "train", seed: int = 0, start: int = 0,
               torch_threads: int | None = 1, progress: bool = False, horizon: int | None = None,
               skill_iterations: Mapping[str, int] | None = None,
-              indices: Sequence[int] | None = None) -> list[Job]:
+              indices: Sequence[int] | None = None, after: str | None = None) -> list[Job]:
     """All jobs of a dataset, configuration-major (config 0 every skill, then config 1, ...).
 
     ``skill_iterations`` (skill -> Adam iterations) overrides ``iterations`` for those skills.
     ``indices`` (the configurations, e.g. from ``tasks.generators.indices_with_stages``) replaces
-    ``start .. start + configs - 1``.
+    ``start .. start + configs - 1``. ``after``: every job is a chain job starting after that
+    skill's demo (``Job.after``).
     """
     per = dict(skill_iterations or {})
     idx = list(range(start, start + configs)) if indices is None else [int(i) for i in indices]
     return [Job(task, split, i, seed, s, profile, preset, per.get(s, iterations), str(out), torch_threads, progress,
-                horizon)
+                horizon, after)
             for i in idx for s in skills]
 
 
@@ -124,7 +125,8 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
              split: str = "train", seed: int = 0, start: int = 0, ray_address: str | None = None,
              progress: bool = True, log: Callable[[str], None] | None = None, horizon: int | None = None,
              torch_threads: int | None = 1, skill_iterations: Mapping[str, int] | None = None,
-             reuse: Sequence[str | os.PathLike] = (), stages: Sequence[str] | None = None) -> dict:
+             reuse: Sequence[str | os.PathLike] = (), stages: Sequence[str] | None = None,
+             after: str | None = None) -> dict:
     """Generate (or resume) a demonstration dataset.
 
     Args:
@@ -151,6 +153,10 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
             alone): ``configs`` then counts the matching ones from ``start`` on
             (``tasks.generators.indices_with_stages``). Demos of one skill on the stages it serves,
             e.g. LiftSpread's rolling pin from a sphere on the board to a flat goal.
+        after: chain demos: each starts where this skill's demo of the same configuration, already
+            in ``out``, leaves the dough after the executor's tool reset (``Job.after``; files
+            ``<split>_<index>_<skill>-after-<after>.npz``, stage ``'after_<after>-><goal kind>'``).
+            E.g. LiftSpread's rolling pin from wherever the spatula's demo put the dough.
 
     Returns:
         {'out', 'total', 'skipped', 'reused', 'done', 'failed', 'errors', 'wall_s'}.
@@ -168,6 +174,12 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     unknown = sorted(set(skill_iterations or {}) - set(known))
     if unknown:
         raise ValueError(f"skill_iterations names skills {unknown} that {task} does not have ({known})")
+    if after is not None:
+        if after not in known:
+            raise ValueError(f"after={after!r} is not a skill of {task} ({known})")
+        if after in skills:
+            raise ValueError(f"after={after!r} is also one of the skills to demonstrate; a chain's second "
+                             f"skill must be another one (e.g. --tools {[k for k in known if k != after][0]})")
     # Before the manifest: a bad --stages leaves no directory behind.
     indices = None
     if stages:
@@ -187,7 +199,13 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     in_process = ray_address is None and workers <= 0
     jobs_all = plan_jobs(task, configs, skills, out, profile, preset, iterations, split, seed, start,
                          torch_threads=torch_threads, progress=progress and in_process, horizon=horizon,
-                         skill_iterations=skill_iterations, indices=indices)
+                         skill_iterations=skill_iterations, indices=indices, after=after)
+    if after is not None:
+        missing = sorted({j.after_filename for j in jobs_all if not manifest.is_finished(out, j.after_filename)})
+        if missing:
+            raise FileNotFoundError(f"{out}: {len(missing)} {after} demo(s) that chain jobs start after are missing "
+                                    f"({', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''}); make them "
+                                    f"first: the same command with --tools {after} and without --after")
     todo = [j for j in jobs_all if not manifest.is_finished(out, j.filename)]
     skipped = len(jobs_all) - len(todo)
     if skipped:

@@ -24,6 +24,13 @@ GENERATOR_VERSION = "trajopt-1"
 
 _ENVS: dict = {}
 
+#: Separator in a chain demo's file name: ``train_00003_rolling_pin-after-spatula.npz``.
+AFTER_SEP = "-after-"
+
+#: A chain start whose replay of the earlier demo ends farther than this (m, max over particles)
+#: from that demo's recorded last frame is refused: the demo was made by other simulator code.
+MAX_REPLAY_ERROR_M = 0.01
+
 
 @dataclass(frozen=True)
 class Job:
@@ -43,6 +50,9 @@ class Job:
             reductions, and hence the files, do not depend on where a job ran; None = leave as is).
         progress: show the optimiser's progress bar.
         horizon: action steps T (None = the task's, 50).
+        after: a chain's second skill: start where ``after``'s demo of the same configuration (in
+            ``out``) leaves the dough, replayed and followed by the executor's tool reset
+            (:func:`chain_configuration`); None = from the configuration's own start.
     """
 
     task: str
@@ -57,16 +67,26 @@ class Job:
     torch_threads: int | None = 1
     progress: bool = False
     horizon: int | None = None
+    after: str | None = None
 
     @property
     def filename(self) -> str:
-        """The trajectory file name (``data.trajectory.trajectory_filename``)."""
+        """The trajectory file name (``data.trajectory.trajectory_filename``; a chain job's skill
+        part is ``<skill>-after-<after>``)."""
         from diffskill_ros.data.trajectory import trajectory_filename
-        return trajectory_filename(self.split, self.index, self.skill)
+        name = self.skill if self.after is None else f"{self.skill}{AFTER_SEP}{self.after}"
+        return trajectory_filename(self.split, self.index, name)
+
+    @property
+    def after_filename(self) -> str | None:
+        """The file of the demo a chain job starts after (None for a plain job)."""
+        from diffskill_ros.data.trajectory import trajectory_filename
+        return None if self.after is None else trajectory_filename(self.split, self.index, self.after)
 
     def optimizer_seed(self) -> int:
         """Deterministic per-job seed of the optimiser's subsample draws."""
-        return int(zlib.crc32(f"{self.task}/{self.split}/{self.index}/{self.skill}".encode()) ^ (self.seed * 7919)) & 0x7FFFFFFF
+        key = f"{self.task}/{self.split}/{self.index}/{self.skill}" + ("" if self.after is None else f"/after/{self.after}")
+        return int(zlib.crc32(key.encode()) ^ (self.seed * 7919)) & 0x7FFFFFFF
 
 
 def trajopt_config(task, job: Job):
@@ -137,14 +157,22 @@ def demo_inputs_hash(job: Job, conf=None) -> str:
 
     Args:
         conf: the job's configuration if already made (else it is generated, a few ms).
+    A chain job (``job.after``) counts its configuration as the base configuration plus the
+    ``demo_inputs_hash`` of the demo it starts after (which fixes the chain start, up to the host
+    CPU's code generation), so ``conf`` is the base configuration there too.
     """
-    if conf is None:
-        from diffskill_ros.tasks import load_task
-        from diffskill_ros.tasks.generators import make_configuration
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import make_configuration
+    if conf is None or job.after is not None:
         conf = make_configuration(load_task(job.task), job.split, job.index, job.seed, job.profile)
     settings = config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill,
                            generator=False)
-    key = json.dumps([settings, job.optimizer_seed(), conf.content_sha256()])
+    parts = [settings, job.optimizer_seed(), conf.content_sha256()]
+    if job.after is not None:
+        from diffskill_ros.data.trajectory import read_trajectory
+        prev = read_trajectory(Path(job.out) / job.after_filename)
+        parts += ["after", job.after, str(prev.meta.extra.get("demo_inputs_hash", ""))]
+    key = json.dumps(parts)
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
@@ -156,6 +184,64 @@ def get_env(task_name: str, profile: str):
         from diffskill_ros.tasks import load_task
         _ENVS[key] = DoughEnv(load_task(task_name), profile)
     return _ENVS[key]
+
+
+def chain_configuration(env, job: Job, conf):
+    """The configuration a chain job starts from: where ``job.after``'s demo leaves the dough.
+
+    The earlier demo (``out/<after_filename>``) is replayed from its settled start, then the tools
+    are teleported back to their start poses and the dough settles for the executor's zero steps,
+    as ``planning.execute`` does between two skills of a plan. Its particles at rest are the new
+    start (the solver's settle then runs from them, as from any configuration); the goal and the
+    tools' start poses are the base configuration's.
+
+    Args:
+        env: the worker's env (it is reset and stepped).
+        job: a job with ``after`` set.
+        conf: the job's base configuration.
+
+    Returns:
+        (configuration, info): the chain start (stage ``'after_<skill>-><goal kind>'``) and
+        {'after_file', 'after_replay_error_m', 'after_ni'}.
+
+    Raises:
+        FileNotFoundError: the earlier demo is not in ``job.out``.
+        ValueError: it is another job's demo, or its replay ends more than
+            :data:`MAX_REPLAY_ERROR_M` from its recording.
+    """
+    from dataclasses import replace
+
+    from diffskill_ros.data.trajectory import read_trajectory
+    from diffskill_ros.planning.config import ExecutorConfig
+    from diffskill_ros.tasks.generators import STAGE_SEP
+    from diffskill_ros.trajopt.optimizer import settle
+
+    path = Path(job.out) / job.after_filename
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: the {job.after} demo this chain job starts after is missing; "
+                                f"make it first (generate --tools {job.after})")
+    prev = read_trajectory(path)
+    m = prev.meta
+    if (m.skill, m.split, m.config_index, m.seed) != (job.after, job.split, job.index, job.seed):
+        raise ValueError(f"{path}: a demo of {m.skill} on {m.split}[{m.config_index}] seed {m.seed}, "
+                         f"not {job.after} on {job.split}[{job.index}] seed {job.seed}")
+    env.reset(conf)
+    settle(env, int(m.extra.get("settle_steps", 0)))
+    for a in prev.actions:
+        env.step(a.astype(np.float64))
+    err = float(np.abs(env.particles() - prev.particles[-1]).max())
+    if not err <= MAX_REPLAY_ERROR_M:
+        raise ValueError(f"{path}: its actions replayed here end {err:.4f} m from its recorded last frame "
+                         f"(> {MAX_REPLAY_ERROR_M} m): it was made by other simulator code; remake it")
+    env.reset_tools()
+    settle(env, ExecutorConfig().zero_steps)
+    x = np.array(env.particles(), np.float32)
+    x.setflags(write=False)
+    goal_kind = str(conf.stage).split(STAGE_SEP)[-1]
+    chain = replace(conf, init_particles=x, stage=f"after_{job.after}{STAGE_SEP}{goal_kind}",
+                    params={**dict(conf.params), "after": job.after_filename})
+    return chain, {"after_file": job.after_filename, "after_replay_error_m": err,
+                   "after_ni": float(m.normalized_improvement)}
 
 
 def make_demo(job: Job, chash: str):
@@ -175,7 +261,10 @@ def make_demo(job: Job, chash: str):
     t0 = time.perf_counter()
     env = get_env(job.task, job.profile)
     task = env.task
-    conf = make_configuration(task, job.split, job.index, job.seed, job.profile)
+    conf = base = make_configuration(task, job.split, job.index, job.seed, job.profile)
+    chain_info = {}
+    if job.after is not None:
+        conf, chain_info = chain_configuration(env, job, base)
     cfg = trajopt_config(task, job)
     res = solve(env, conf, job.skill, cfg, horizon=job.horizon, desc=f"{job.split}[{job.index}]/{job.skill}")
     t_opt = time.perf_counter() - t0
@@ -218,10 +307,10 @@ def make_demo(job: Job, chash: str):
                "best_iteration": int(res.best_iteration), "restart": res.restart,
                "initial_loss": float(res.initial_loss), "optimizer_ni": float(res.normalized_improvement),
                "stage": conf.stage, "configuration_generator": conf.generator_version,
-               "skill_config_hash": job_settings_hash(job), "demo_inputs_hash": demo_inputs_hash(job, conf),
+               "skill_config_hash": job_settings_hash(job), "demo_inputs_hash": demo_inputs_hash(job, base),
                "settle_steps": cfg.settle_steps, "reset_steps": int(rm.n_steps),
                "reset_converged": bool(rm.converged), "reset_diverged": bool(rm.diverged),
-               "reset_frame_steps": rm.frame_steps.tolist(),
+               "reset_frame_steps": rm.frame_steps.tolist(), **chain_info,
                "timings": {**{k: round(v, 3) for k, v in res.timings.items()}, "optimize_s": round(t_opt, 3),
                            "record_s": round(wall - t_opt, 3)}})
     return Trajectory(

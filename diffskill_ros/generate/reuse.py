@@ -62,6 +62,14 @@ def find_reusable(job: Job, dataset_hash: str, manifests: Sequence[tuple[Path, o
             if log:
                 log(f"reuse: {d / job.filename} refused: it is another job's demo")
             continue
+        if job.after is not None:
+            # A chain demo depends on the demo it started after, which the settings do not fix.
+            inputs_hash = inputs_hash or demo_inputs_hash(job)
+            if mt.extra.get("demo_inputs_hash") != inputs_hash:
+                if log:
+                    log(f"reuse: {d / job.filename} refused: it started after another {job.after} demo")
+                continue
+            return d / job.filename, entry.sha256, mt, tr.horizon
         if mt.config_hash not in want_hashes and mt.extra.get("skill_config_hash") not in want_hashes:
             recorded = mt.extra.get("demo_inputs_hash")
             if recorded is not None:
