@@ -21,18 +21,28 @@ def _stats(v: list[float]) -> dict:
 MOVED_NI = 0.1
 
 
-def _by_stage(stages: list[str], ni: np.ndarray) -> dict:
+def _by_stage(stages: list[str], ni: np.ndarray, before_ni: np.ndarray | None = None) -> dict:
     """Per configuration stage (e.g. 'board_sphere->flat_box'): count, mean NI, fraction above MOVED_NI.
 
     A skill is only expected to succeed on its own stage; the per-skill mean hides that (at 30
     iterations half of LiftSpread's pin demos on its own stage never touched the dough).
+    ``before_ni``: per demo, the NI of the demo a chain demo started after (NaN for plain demos);
+    a stage of chain demos then also gets 'chained', the mean of 1 - (1 - before)(1 - NI): the two
+    skills' improvement from the configuration's own start, taking the chain start's distance to
+    the goal as the earlier demo's last (the tool reset in between moves it a little).
     """
     out = {}
     for st in sorted(set(stages)):
-        v = ni[np.asarray(stages) == st]
-        v = v[np.isfinite(v)]
+        sel = np.asarray(stages) == st
+        v = ni[sel]
+        ok = np.isfinite(v)
+        v = v[ok]
         out[st] = {"count": int(v.size), "mean": float(v.mean()) if v.size else float("nan"),
                    "moved": float(np.mean(v > MOVED_NI)) if v.size else float("nan")}
+        if before_ni is not None and np.isfinite(before_ni[sel][ok]).any():
+            b = before_ni[sel][ok]
+            chained = 1.0 - (1.0 - b) * (1.0 - v)
+            out[st]["chained"] = float(np.nanmean(chained))
     return out
 
 
@@ -55,7 +65,8 @@ def report(directory: str, png: str | None = None, n_demos: int = 4) -> dict:
 
     d = Path(directory)
     scan = scan_dataset(d)
-    groups: dict[str, dict[str, list]] = defaultdict(lambda: {"ni": [], "wall": [], "files": [], "stage": []})
+    groups: dict[str, dict[str, list]] = defaultdict(lambda: {"ni": [], "wall": [], "files": [], "stage": [],
+                                                              "before": []})
     thresholds: dict[str, float] = {}
     for name in scan.valid:
         from diffskill_ros.data.trajectory import read_meta
@@ -65,6 +76,7 @@ def report(directory: str, png: str | None = None, n_demos: int = 4) -> dict:
         g["wall"].append(m.wall_time_s)
         g["files"].append(name)
         g["stage"].append(str(m.extra.get("stage", "?")))
+        g["before"].append(float(m.extra.get("after_ni", np.nan)))
         if m.task not in thresholds:
             try:
                 thresholds[m.task] = load_task(m.task).success_threshold
@@ -78,7 +90,7 @@ def report(directory: str, png: str | None = None, n_demos: int = 4) -> dict:
                               "wall_time_s": _stats(g["wall"]), "success_threshold": thr,
                               "success_rate": float(np.mean(ni >= thr)) if ni.size else float("nan"),
                               "histogram": np.histogram(np.clip(ni, -0.5, 1.0), bins=6, range=(-0.5, 1.0))[0].tolist(),
-                              "by_stage": _by_stage(g["stage"], ni)}
+                              "by_stage": _by_stage(g["stage"], ni, np.asarray(g["before"], np.float64))}
     if png != "" and scan.valid:
         from diffskill_ros.render import save_strip
         # a few demos spread over the groups
@@ -147,8 +159,9 @@ def format_report(summary: dict) -> str:
                      f"{w.get('median', float('nan')):14.1f} {w.get('max', float('nan')):10.1f}")
         lines.append(f"{'':28s}      NI histogram [-0.5..1.0, 6 bins]: {g['histogram']}")
         for st, b in g.get("by_stage", {}).items():
+            chained = f"; chained from the configuration's start {b['chained']:.3f}" if "chained" in b else ""
             lines.append(f"{'':28s}      stage {st}: n={b['count']} NI mean {b['mean']:.3f}, "
-                         f"{b['moved']:.0%} above {MOVED_NI}")
+                         f"{b['moved']:.0%} above {MOVED_NI}{chained}")
     if summary["corrupt"]:
         lines.append(f"corrupt files: {summary['corrupt']}")
     if summary["png"]:
