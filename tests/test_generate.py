@@ -348,6 +348,11 @@ def test_chain_demos_start_where_the_earlier_skill_left_the_dough(tmp_path, monk
     # Its inputs hash names the earlier demo; a plain pin demo of the configuration is another job.
     assert c.meta.extra["demo_inputs_hash"] == demo_inputs_hash(job) != demo_inputs_hash(replace(job, after=None))
     assert gen(skills=["rolling_pin"], after="spatula")["skipped"] == 1  # resumes
+    lines = []
+    s = generate("LiftSpread", 1, out, skills=["rolling_pin"], workers=0, profile="tiny", iterations=1, progress=False,
+                 horizon=H, log=lines.append, stages=["spatula_sphere->flat_box"], after="spatula",
+                 after_min_ni=a.meta.normalized_improvement + 1e-3)
+    assert s["total"] == 0 and any("1 configuration(s) skipped" in ln for ln in lines)
     b = report(str(out), png="")["groups"]["LiftSpread/rolling_pin"]["by_stage"][c.meta.extra["stage"]]
     ni_a, ni_c = a.meta.normalized_improvement, c.meta.normalized_improvement
     assert b["count"] == 1 and b["chained"] == pytest.approx(1 - (1 - ni_a) * (1 - ni_c))

@@ -126,7 +126,7 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
              progress: bool = True, log: Callable[[str], None] | None = None, horizon: int | None = None,
              torch_threads: int | None = 1, skill_iterations: Mapping[str, int] | None = None,
              reuse: Sequence[str | os.PathLike] = (), stages: Sequence[str] | None = None,
-             after: str | None = None) -> dict:
+             after: str | None = None, after_min_ni: float | None = None) -> dict:
     """Generate (or resume) a demonstration dataset.
 
     Args:
@@ -157,6 +157,10 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
             in ``out``, leaves the dough after the executor's tool reset (``Job.after``; files
             ``<split>_<index>_<skill>-after-<after>.npz``, stage ``'after_<after>-><goal kind>'``).
             E.g. LiftSpread's rolling pin from wherever the spatula's demo put the dough.
+        after_min_ni: with ``after``: skip the configurations whose earlier demo reached a
+            normalized improvement below this (a failed first skill leaves the dough where no plan
+            that succeeds goes on from; LiftSpread session 25: after a spatula demo below 0.5 the
+            pin's demos reached -1.0 to 0.07). ``configs`` still counts them.
 
     Returns:
         {'out', 'total', 'skipped', 'reused', 'done', 'failed', 'errors', 'wall_s'}.
@@ -206,6 +210,15 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
             raise FileNotFoundError(f"{out}: {len(missing)} {after} demo(s) that chain jobs start after are missing "
                                     f"({', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''}); make them "
                                     f"first: the same command with --tools {after} and without --after")
+        if after_min_ni is not None:
+            from diffskill_ros.data.trajectory import read_meta
+            low = [j for j in jobs_all if not read_meta(Path(out) / j.after_filename).normalized_improvement >= after_min_ni]
+            if low:
+                jobs_all = [j for j in jobs_all if j not in low]
+                log(f"after: {len(low)} configuration(s) skipped, their {after} demo below NI {after_min_ni:g} "
+                    f"({', '.join(str(j.index) for j in low[:8])}{' ...' if len(low) > 8 else ''})")
+    elif after_min_ni is not None:
+        raise ValueError("after_min_ni needs after")
     todo = [j for j in jobs_all if not manifest.is_finished(out, j.filename)]
     skipped = len(jobs_all) - len(todo)
     if skipped:

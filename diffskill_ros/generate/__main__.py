@@ -44,6 +44,9 @@ def _gen_parser() -> argparse.ArgumentParser:
                    help="chain demos: start each where SKILL's demo of the same configuration (already in --out) "
                         "leaves the dough after the tools reset, as in a plan's second skill (e.g. --tools "
                         "rolling_pin --after spatula); files <split>_<index>_<skill>-after-SKILL.npz")
+    p.add_argument("--after-min-ni", type=float, default=None, metavar="X",
+                   help="with --after: skip configurations whose earlier demo reached a normalized improvement "
+                        "below X (a failed first skill; default: keep all)")
     p.add_argument("--seed", type=int, default=0, help="configuration seed")
     p.add_argument("--ray-address", default=None, metavar="ADDR",
                    help="run the jobs on this Ray cluster (e.g. 127.0.0.1:6379) instead of the local pool")
@@ -99,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
                            preset=a.preset, iterations=a.iters, split=a.split, seed=a.seed, start=a.start,
                            ray_address=a.ray_address, progress=not a.no_progress,
                            horizon=a.horizon, skill_iterations=skill_iters or None, reuse=a.reuse,
-                           stages=a.stages, after=a.after)
+                           stages=a.stages, after=a.after,
+                           after_min_ni=a.after_min_ni)
     except (ValueError, FileNotFoundError) as e:
         print(str(e), file=sys.stderr)
         return 2
