@@ -155,15 +155,16 @@ def demo_inputs_hash(job: Job, conf=None) -> str:
     that leaves a configuration's arrays alone (LiftSpread version 2 widened only the board inits)
     keeps its demos reusable. Recorded in every demo as ``extra['demo_inputs_hash']``.
 
-    Args:
-        conf: the job's configuration if already made (else it is generated, a few ms).
     A chain job (``job.after``) counts its configuration as the base configuration plus the
-    ``demo_inputs_hash`` of the demo it starts after (which fixes the chain start, up to the host
-    CPU's code generation), so ``conf`` is the base configuration there too.
+    ``demo_inputs_hash`` of the demo it starts after in ``job.out`` (which fixes the chain start, up
+    to the host CPU's code generation).
+
+    Args:
+        conf: the job's (base) configuration if already made (else it is generated, a few ms).
     """
-    from diffskill_ros.tasks import load_task
-    from diffskill_ros.tasks.generators import make_configuration
-    if conf is None or job.after is not None:
+    if conf is None:
+        from diffskill_ros.tasks import load_task
+        from diffskill_ros.tasks.generators import make_configuration
         conf = make_configuration(load_task(job.task), job.split, job.index, job.seed, job.profile)
     settings = config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill,
                            generator=False)
