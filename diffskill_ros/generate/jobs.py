@@ -170,9 +170,9 @@ def demo_inputs_hash(job: Job, conf=None) -> str:
                            generator=False)
     parts = [settings, job.optimizer_seed(), conf.content_sha256()]
     if job.after is not None:
-        from diffskill_ros.data.trajectory import read_trajectory
-        prev = read_trajectory(Path(job.out) / job.after_filename)
-        parts += ["after", job.after, str(prev.meta.extra.get("demo_inputs_hash", ""))]
+        from diffskill_ros.data.trajectory import read_meta
+        prev = read_meta(Path(job.out) / job.after_filename)
+        parts += ["after", job.after, str(prev.extra.get("demo_inputs_hash", ""))]
     key = json.dumps(parts)
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
