@@ -231,6 +231,41 @@ def test_skills_stage_continues_a_run_and_checks_data(tiny_run, tmp_path):
         train_run(other, root / "run", dataclasses.replace(cfg, stage="skills"))
 
 
+def test_policy_ensemble_retrains_skills_on_a_run_and_bc_keeps_its_count(tiny_run, tmp_path):
+    import shutil
+
+    from diffskill_ros.models.policy import PolicyEnsemble, policy_members
+    root, cfg, m1 = tiny_run
+    run = tmp_path / "ens"
+    shutil.copytree(root / "run", run)
+    ens = dataclasses.replace(cfg, stage="skills", policy_ensemble=3)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("diffskill_ros.train.skills_stage.cache_latents", _pca_latents)
+        m3 = train_run(root / "data", run, ens)
+    doc = json.loads((run / "checkpoint.json").read_text())
+    # the VAE and the BC baseline stay listed (their shapes did not change), skills are rewritten
+    assert doc["config"]["policy_ensemble"] == 3 and set(doc["weights"]) == {"vae", "skills", "bc"}
+    models = load_skill_models(run, parts=("vae", "skills", "bc"), expected_manifest_digest=m3["dataset_manifest_sha256"])
+    pol = models.policies[1]
+    assert isinstance(pol, PolicyEnsemble) and len(pol.members) == 3
+    w = [mem.action_head[0].weight for mem in policy_members(pol)]
+    assert not torch.equal(w[0], w[1]) and not torch.equal(w[1], w[2])
+    x, g = torch.rand(2, 4, 64, 64), torch.rand(2, 4, 64, 64)
+    a, d = pol(x, g)
+    outs = pol.member_outputs(x, g)
+    assert torch.allclose(a, torch.stack([o[0] for o in outs]).mean(0))
+    assert torch.allclose(d, torch.stack([o[1] for o in outs]).mean(0))
+    for tool in ("rolling_pin", "spatula"):  # the mean's squared error is at most the members' mean one
+        assert m3[f"action_mse/{tool}"] <= m3[f"action_mse_member_mean/{tool}"] + 1e-7
+        assert np.isfinite(m3[f"action_mse/{tool}"]) and f"action_mse_member_mean/{tool}" not in m1
+    # a 'bc' continuation at the default count keeps the skills' ensemble and weights
+    train_run(root / "data", run, dataclasses.replace(cfg, stage="bc"))
+    doc = json.loads((run / "checkpoint.json").read_text())
+    assert doc["config"]["policy_ensemble"] == 3 and "skills" in doc["weights"]
+    with pytest.raises(ValueError, match="policy_ensemble"):
+        TrainConfig(policy_ensemble=0)
+
+
 @pytest.mark.parametrize("extra", [{}, {"n_mined_neg": 8, "mined_steps": 3, "feas_after_reset_p": 0.5,
                                     "n_cross_tool_neg": 8}],
                          ids=["reference", "mined+after_reset+cross_tool"])

@@ -69,8 +69,13 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
     weights: dict[str, str] = {}
     if meta_path.exists():
         old = _read_json(meta_path)
-        if old.get("dataset_manifest_sha256") == manifest_digest and old.get("config") == to_dict(models.config):
-            weights = dict(old.get("weights", {}))
+        if old.get("dataset_manifest_sha256") == manifest_digest:
+            old_cfg, new_cfg = _with_ensemble(old.get("config")), to_dict(models.config)
+            if old_cfg == new_cfg:
+                weights = dict(old.get("weights", {}))
+            elif isinstance(old_cfg, dict) and {**old_cfg, "policy_ensemble": 0} == {**new_cfg, "policy_ensemble": 0}:
+                # another member count: the skill policies' shapes changed, the VAE and BC did not
+                weights = {k: v for k, v in old.get("weights", {}).items() if k != "skills"}
     for part in parts:
         if part not in PARTS:
             raise ValueError(f"unknown part {part!r}; parts: {list(PARTS)}")
@@ -86,6 +91,11 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
     text = json.dumps(doc, indent=1, sort_keys=True).encode()
     atomic_write_bytes(meta_path, lambda f: f.write(text))
     return meta_path
+
+
+def _with_ensemble(config: Any) -> Any:
+    """A stored model config with ``policy_ensemble`` filled in (checkpoints before it had one member)."""
+    return {"policy_ensemble": 1, **config} if isinstance(config, dict) else config
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -75,3 +75,43 @@ class GoalConditionedPolicy(nn.Module):
             goal = goal + (torch.rand_like(goal) * 2 - 1) * n
         h = self.encoder(torch.cat([obs, goal], dim=1))
         return torch.tanh(self.action_head(h)), self.done_head(h).squeeze(-1)
+
+
+class PolicyEnsemble(nn.Module):
+    """M independently initialised :class:`GoalConditionedPolicy` members acting as one.
+
+    A behaviour-cloned policy trained on a few dozen demos is a draw: the same data with another
+    seed moves its closed-loop result as much as any data change did (docs/RESULTS.md, sessions
+    17 and 25). Averaging members trained side by side on the same batches (each on its own loss)
+    removes much of that seed variance at M times the inference cost.
+
+    forward: (obs (B, 4, H, W), goal (B, 4, H, W)) -> (mean action (B, action_dim) in [-1, 1],
+    mean done logit (B,)), the same contract as one member.
+    """
+
+    def __init__(self, config: PolicyConfig, n_members: int) -> None:
+        super().__init__()
+        check_positive("n_members", n_members)
+        self.config = config
+        self.members = nn.ModuleList(GoalConditionedPolicy(config) for _ in range(n_members))
+
+    def member_outputs(self, obs: torch.Tensor, goal: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Each member's (action (B, action_dim), done logit (B,)); training uses these."""
+        return [m(obs, goal) for m in self.members]
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """See the class docstring."""
+        outs = self.member_outputs(obs, goal)
+        return (torch.stack([a for a, _ in outs]).mean(0), torch.stack([d for _, d in outs]).mean(0))
+
+
+def make_policy(config: PolicyConfig, n_members: int = 1) -> nn.Module:
+    """One :class:`GoalConditionedPolicy` (n_members 1: the reference's; checkpoint names
+    ``policies.k.*``) or a :class:`PolicyEnsemble` (``policies.k.members.m.*``)."""
+    check_positive("n_members", n_members)
+    return GoalConditionedPolicy(config) if n_members == 1 else PolicyEnsemble(config, n_members)
+
+
+def policy_members(policy: nn.Module) -> list[GoalConditionedPolicy]:
+    """The members of a policy made by :func:`make_policy` ([policy] for a single one)."""
+    return list(policy.members) if isinstance(policy, PolicyEnsemble) else [policy]

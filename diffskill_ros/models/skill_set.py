@@ -15,7 +15,8 @@ from torch import nn
 
 from diffskill_ros.data.normalize import Normalization
 from diffskill_ros.models.heads import FeasibilityPredictor, HeadConfig, RewardPredictor
-from diffskill_ros.models.policy import GoalConditionedPolicy, PolicyConfig
+from diffskill_ros.models.mlp import check_positive
+from diffskill_ros.models.policy import GoalConditionedPolicy, PolicyConfig, make_policy
 from diffskill_ros.models.vae import RGBDVAE, VAEConfig
 
 #: Parameter-name prefixes of the checkpoint parts.
@@ -34,6 +35,9 @@ class SkillModelsConfig:
         vae: VAE config.
         head: feasibility / reward MLP config.
         policy: template for the per-tool policies and BC (its action_dim is replaced per tool).
+        policy_ensemble: members per skill policy (1: one policy, the reference's; M > 1: a
+            :class:`~diffskill_ros.models.policy.PolicyEnsemble` of M, actions averaged). The BC
+            baseline stays a single policy.
     """
 
     task: str
@@ -42,8 +46,10 @@ class SkillModelsConfig:
     vae: VAEConfig = field(default_factory=VAEConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(action_dim=1))
+    policy_ensemble: int = 1
 
     def __post_init__(self) -> None:
+        check_positive("policy_ensemble", self.policy_ensemble)
         if not self.action_tools or len(self.action_tools) != len(self.action_slices):
             raise ValueError(f"need one action slice per tool, got {self.action_tools} / {self.action_slices}")
         for name, (a, b) in zip(self.action_tools, self.action_slices):
@@ -73,8 +79,8 @@ class SkillModels(nn.Module):
         self.config = c = config
         self.normalization = normalization or Normalization()
         self.vae = RGBDVAE(c.vae)
-        self.policies = nn.ModuleList(
-            GoalConditionedPolicy(dataclasses.replace(c.policy, action_dim=b - a)) for a, b in c.action_slices)
+        self.policies = nn.ModuleList(make_policy(dataclasses.replace(c.policy, action_dim=b - a), c.policy_ensemble)
+                                      for a, b in c.action_slices)
         self.feasibility = nn.ModuleList(FeasibilityPredictor(c.head) for _ in c.action_tools)
         self.reward = RewardPredictor(c.head)
         self.bc = GoalConditionedPolicy(dataclasses.replace(c.policy, action_dim=c.action_dim))

@@ -69,6 +69,9 @@ class TrainConfig:
         w_action, w_done, w_feasibility, w_reward: loss weights (1, 1, 10, 1).
         head_hidden: feasibility / reward MLP sizes (reference 3 x 1024).
         policy_strides: strides of the policy's four 3 x 3 convs (reference 2, 1, 1, 1).
+        policy_ensemble: members per skill policy, trained side by side on the same batches
+            and averaged at run time (1: the reference's single policy). Shapes only the skills
+            stage: a run continued with 'bc' keeps the count its skills were trained with.
         max_trajectories: use only the first n files of the dataset (quick runs).
         skill_by_stage: (initial stage, skill) pairs: a demo whose configuration starts at that
             stage is used only if it is of that skill (the original's CutRearrange rule: knife
@@ -112,6 +115,7 @@ class TrainConfig:
     w_reward: float = 1.0
     head_hidden: tuple[int, ...] = (256, 256, 256)
     policy_strides: tuple[int, ...] = (2, 2, 2, 1)
+    policy_ensemble: int = 1
     max_trajectories: int | None = None
     skill_by_stage: tuple[tuple[str, str], ...] = ()
     num_threads: int = 1
@@ -124,7 +128,7 @@ class TrainConfig:
         for name in ("vae_epochs", "skill_epochs", "bc_epochs"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("vae_batch_size", "batch_size", "num_threads"):
+        for name in ("vae_batch_size", "batch_size", "num_threads", "policy_ensemble"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_buffer_neg < 0 or self.n_random_neg < 0 or self.n_buffer_neg + self.n_random_neg == 0:

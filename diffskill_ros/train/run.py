@@ -48,7 +48,8 @@ def model_config_for(ds: DemoDataset, cfg: TrainConfig) -> SkillModelsConfig:
         task=ds.task, action_tools=ds.action_tools,
         action_slices=tuple(ds.action_slices[t] for t in ds.action_tools), vae=vae,
         head=HeadConfig(latent_dim=vae.latent_dim, hidden=tuple(cfg.head_hidden)),
-        policy=PolicyConfig(action_dim=1, image_size=size, conv_strides=tuple(cfg.policy_strides)))
+        policy=PolicyConfig(action_dim=1, image_size=size, conv_strides=tuple(cfg.policy_strides)),
+        policy_ensemble=cfg.policy_ensemble)
 
 
 def _stored_vae_beta(run: Path) -> float | None:
@@ -58,6 +59,14 @@ def _stored_vae_beta(run: Path) -> float | None:
         return float(read_checkpoint_info(run)["config"]["vae"]["beta"])
     except (KeyError, TypeError, ValueError):
         return None
+
+
+def _stored_policy_ensemble(run: Path) -> int:
+    """The skill policies' member count in the run's checkpoint.json (1 if it names none)."""
+    try:
+        return int(read_checkpoint_info(run)["config"].get("policy_ensemble", 1))
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return 1
 
 
 def _stage_configs(run: Path) -> dict[str, Any]:
@@ -95,7 +104,18 @@ def train_run(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Trai
         if beta is not None:
             mcfg = dataclasses.replace(mcfg, vae=dataclasses.replace(mcfg.vae, beta=beta))
         parts = ("vae",) if "skills" in stages else ()
-        models = load_skill_models(run, parts=parts, expected_manifest_digest=ds.manifest_digest, expected_config=mcfg)
+        # The member count only shapes the skills stage: retraining skills may change it (the
+        # VAE is loaded under the stored count), a 'bc' continuation keeps the stored one.
+        stored = dataclasses.replace(mcfg, policy_ensemble=_stored_policy_ensemble(run))
+        models = load_skill_models(run, parts=parts, expected_manifest_digest=ds.manifest_digest,
+                                   expected_config=stored)
+        if "skills" in stages and stored != mcfg:
+            fresh = SkillModels(mcfg, models.normalization)
+            fresh.vae.load_state_dict(models.vae.state_dict())
+            fresh.latent_prior, fresh.latent_prior_error = models.latent_prior, models.latent_prior_error
+            models = fresh
+        elif "skills" not in stages:
+            mcfg = stored
         if models.normalization != data.norm:
             raise CheckpointError(f"{run / CHECKPOINT_JSON}: normalisation differs from the data's (other split?)")
         models.train()

@@ -18,6 +18,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from diffskill_ros.models.latent_prior import LatentPrior
+from diffskill_ros.models.policy import policy_members
 from diffskill_ros.models.skill_set import SkillModels
 from diffskill_ros.planning.config import PlannerConfig
 from diffskill_ros.train.config import TrainConfig
@@ -93,15 +94,28 @@ def policy_goals(data: PreparedData, pb: PolicyBatch, recon: _Reconstructions | 
     return goals
 
 
-def policy_loss(models: SkillModels, data: PreparedData, tool: int, pb: PolicyBatch,
-                goals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(action MSE over the tool's dims, done BCE) of one policy batch (goals default: the
-    batch's goal images)."""
+def policy_member_losses(models: SkillModels, data: PreparedData, tool: int, pb: PolicyBatch,
+                         goals: torch.Tensor | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(action MSE over the tool's dims, done BCE) of each member of tool ``tool``'s policy (one
+    pair for a single policy) on one policy batch (goals default: the batch's goal images).
+    Members share the batch and are trained on their own losses, not on their average's."""
     lo, hi = models.config.action_slices[tool]
     goals = data.goal_images(pb.traj, pb.goal_frame) if goals is None else goals
-    a_pred, done_logit = models.policies[tool](data.frames(pb.frame), goals)
+    obs = data.frames(pb.frame)
     target = data.actions[torch.from_numpy(pb.frame)][:, lo:hi]
-    return F.mse_loss(a_pred, target), F.binary_cross_entropy_with_logits(done_logit, torch.from_numpy(pb.done))
+    done = torch.from_numpy(pb.done)
+    out = []
+    for member in policy_members(models.policies[tool]):
+        a_pred, done_logit = member(obs, goals)
+        out.append((F.mse_loss(a_pred, target), F.binary_cross_entropy_with_logits(done_logit, done)))
+    return out
+
+
+def policy_loss(models: SkillModels, data: PreparedData, tool: int, pb: PolicyBatch,
+                goals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(action MSE, done BCE) of one policy batch, averaged over the policy's members."""
+    losses = policy_member_losses(models, data, tool, pb, goals)
+    return torch.stack([a for a, _ in losses]).mean(), torch.stack([d for _, d in losses]).mean()
 
 
 def feasibility_loss(models: SkillModels, tool: int, z_t: torch.Tensor, z_g: torch.Tensor, label: torch.Tensor,
@@ -193,16 +207,23 @@ class _Sampler:
         return self.lat.get(frame, noisy=noisy), self.lat.get(tr, goals=True, noisy=noisy), target
 
 
-def _step_losses(models: SkillModels, data: PreparedData, s: _Sampler, batches: dict, cfg: TrainConfig) -> dict:
+def _step_losses(models: SkillModels, data: PreparedData, s: _Sampler, batches: dict, cfg: TrainConfig
+                 ) -> tuple[dict, dict]:
+    """(losses by name, summed into the total; {ensemble member prefix: its action + done loss},
+    for per-member weight selection, empty for single policies)."""
     out: dict[str, torch.Tensor] = {}
+    members: dict[str, torch.Tensor] = {}
     for k in range(data.ds.n_tools):
-        la, ld = policy_loss(models, data, k, *batches[f"pol{k}"])
+        per_member = policy_member_losses(models, data, k, *batches[f"pol{k}"])
+        if len(per_member) > 1:
+            members.update({f"policies.{k}.members.{m}": la + ld for m, (la, ld) in enumerate(per_member)})
+        out[f"action_{k}"] = torch.stack([la for la, _ in per_member]).mean()
+        out[f"done_{k}"] = torch.stack([ld for _, ld in per_member]).mean()
         z_t, z_g = batches[f"feas{k}"]
-        out[f"action_{k}"], out[f"done_{k}"] = la, ld
         out[f"feas_{k}"] = feasibility_loss(models, k, z_t, z_g, s.label, s.weight)
     z_t, z_g, r = batches["reward"]
     out["reward"] = F.mse_loss(models.reward(z_t, z_g), r)
-    return out
+    return out, members
 
 
 def _total(losses: dict, cfg: TrainConfig) -> torch.Tensor:
@@ -283,7 +304,10 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
         m.requires_grad_(False)
     params = [p for n, p in models.named_parameters() if n.startswith(("policies.", "feasibility.", "reward."))]
     opt = torch.optim.Adam(params, lr=cfg.lr)
-    modules = {**{f"policies.{k}": (f"action_{k}", f"done_{k}") for k in range(K)},
+    # Best weights by validation loss per module; an ensemble's members are chosen each on its own
+    # loss (their entries come from _step_losses and replace the policy's).
+    ensemble = models.config.policy_ensemble > 1
+    modules = {**({} if ensemble else {f"policies.{k}": (f"action_{k}", f"done_{k}") for k in range(K)}),
                **{f"feasibility.{k}": (f"feas_{k}",) for k in range(K)}, "reward": ("reward",)}
     best = {m: float("inf") for m in modules}
     best_state = copy.deepcopy(models.state_dict())
@@ -299,7 +323,7 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
             batches = {**{f"pol{k}": train_s.policy(k) for k in range(K)},
                        **{f"feas{k}": train_s.feasibility(k, models=models) for k in range(K)},
                        "reward": train_s.reward()}
-            losses = _step_losses(models, data, train_s, batches, cfg)
+            losses, _ = _step_losses(models, data, train_s, batches, cfg)
             total = _total(losses, cfg)
             opt.zero_grad(set_to_none=True)
             total.backward()
@@ -310,14 +334,16 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
             bar.set_postfix(loss=f"{float(total.detach()):.3f}")
         models.eval()
         with torch.no_grad():
-            val = {n: float(v) for n, v in _step_losses(models, data, val_s, val_batches, cfg).items()}
+            val_t, member_t = _step_losses(models, data, val_s, val_batches, cfg)
+        val = {n: float(v) for n, v in val_t.items()}
         val["total"] = float(_total(val, cfg))
         logger.log("skills", epoch, "train", {n: v / steps for n, v in sums.items()})
         logger.log("skills", epoch, "val", val)
         state = models.state_dict()
-        for mod, names in modules.items():
-            v = sum(val[n] for n in names)
-            if v < best[mod]:
+        by_module = {mod: sum(val[n] for n in names) for mod, names in modules.items()}
+        by_module.update({mod: float(v) for mod, v in member_t.items()})
+        for mod, v in by_module.items():
+            if v < best.setdefault(mod, float("inf")):
                 best[mod] = v
                 for key in state:
                     if key.startswith(mod + "."):
@@ -359,6 +385,11 @@ def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg:
         target = data.actions[torch.from_numpy(pb.frame)][:, lo:hi]
         a, d = models.policies[k](data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame))
         out[f"action_mse/{names[k]}"] = float(F.mse_loss(a, target))
+        members = policy_members(models.policies[k])
+        if len(members) > 1:  # the ensemble's gain over its members
+            out[f"action_mse_member_mean/{names[k]}"] = float(np.mean(
+                [float(F.mse_loss(m(data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame))[0], target))
+                 for m in members]))
         if recon is not None:
             a_r, _ = models.policies[k](data.frames(pb.frame), recon.goal_images(pb.traj, pb.goal_frame))
             out[f"action_mse_recon_goal/{names[k]}"] = float(F.mse_loss(a_r, target))
