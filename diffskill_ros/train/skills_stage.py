@@ -111,13 +111,6 @@ def policy_member_losses(models: SkillModels, data: PreparedData, tool: int, pb:
     return out
 
 
-def policy_loss(models: SkillModels, data: PreparedData, tool: int, pb: PolicyBatch,
-                goals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(action MSE, done BCE) of one policy batch, averaged over the policy's members."""
-    losses = policy_member_losses(models, data, tool, pb, goals)
-    return torch.stack([a for a, _ in losses]).mean(), torch.stack([d for _, d in losses]).mean()
-
-
 def feasibility_loss(models: SkillModels, tool: int, z_t: torch.Tensor, z_g: torch.Tensor, label: torch.Tensor,
                      weight: torch.Tensor) -> torch.Tensor:
     """Balanced (weights sum to 1) binary cross-entropy of f_tool on latent pairs."""
@@ -383,13 +376,13 @@ def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg:
         pb = sample_policy_batch(data.index, s.tool_trajs[k], _VAL_N, s.rng, 0.0, data.done_orig)
         lo, hi = models.config.action_slices[k]
         target = data.actions[torch.from_numpy(pb.frame)][:, lo:hi]
-        a, d = models.policies[k](data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame))
+        obs, goals = data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame)
+        a, d = models.policies[k](obs, goals)
         out[f"action_mse/{names[k]}"] = float(F.mse_loss(a, target))
         members = policy_members(models.policies[k])
         if len(members) > 1:  # the ensemble's gain over its members
             out[f"action_mse_member_mean/{names[k]}"] = float(np.mean(
-                [float(F.mse_loss(m(data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame))[0], target))
-                 for m in members]))
+                [float(F.mse_loss(member(obs, goals)[0], target)) for member in members]))
         if recon is not None:
             a_r, _ = models.policies[k](data.frames(pb.frame), recon.goal_images(pb.traj, pb.goal_frame))
             out[f"action_mse_recon_goal/{names[k]}"] = float(F.mse_loss(a_r, target))
