@@ -83,7 +83,9 @@ class PolicyEnsemble(nn.Module):
     A behaviour-cloned policy trained on a few dozen demos is a draw: the same data with another
     seed moves its closed-loop result as much as any data change did (docs/RESULTS.md, sessions
     17 and 25). Averaging members trained side by side on the same batches (each on its own loss)
-    removes much of that seed variance at M times the inference cost.
+    steadies a skill whose demos the policy can fit (LiftSpread's spatula: NI >= 0.5 after it on
+    38 of 39 episodes of two 3-member runs, 33 of 40 of two single ones; session 26), at M times
+    the inference cost. It does not cure a failure every member shares (that session's pin).
 
     forward: (obs (B, 4, H, W), goal (B, 4, H, W)) -> (mean action (B, action_dim) in [-1, 1],
     mean done logit (B,)), the same contract as one member.

@@ -45,8 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-strides", type=_ints, default=d.policy_strides,
                    help="policy conv strides, comma separated (reference 2,1,1,1)")
     p.add_argument("--policy-ensemble", type=int, default=d.policy_ensemble,
-                   help="members per skill policy, trained side by side and averaged at run time; cuts the "
-                        f"spread over training seeds (default {d.policy_ensemble}: one policy, the reference's)")
+                   help="members per skill policy, trained side by side and averaged at run time; steadies "
+                        f"a skill against the training seed's luck (default {d.policy_ensemble}: one policy, the reference's)")
     p.add_argument("--goal-recon-p", type=float, default=d.goal_recon_p,
                    help="probability of training a policy on its goal's VAE reconstruction, as the planner's "
                         f"decoded subgoals look (default {d.goal_recon_p})")
