@@ -69,13 +69,12 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
     weights: dict[str, str] = {}
     if meta_path.exists():
         old = _read_json(meta_path)
-        if old.get("dataset_manifest_sha256") == manifest_digest:
-            old_cfg, new_cfg = _with_ensemble(old.get("config")), to_dict(models.config)
-            if old_cfg == new_cfg:
-                weights = dict(old.get("weights", {}))
-            elif isinstance(old_cfg, dict) and {**old_cfg, "policy_ensemble": 0} == {**new_cfg, "policy_ensemble": 0}:
-                # another member count: the skill policies' shapes changed, the VAE and BC did not
-                weights = {k: v for k, v in old.get("weights", {}).items() if k != "skills"}
+        old_cfg = old.get("config")
+        if old.get("dataset_manifest_sha256") == manifest_digest and isinstance(old_cfg, dict):
+            (old_rest, old_m), (new_rest, new_m) = _split_ensemble(old_cfg), _split_ensemble(to_dict(models.config))
+            if old_rest == new_rest:
+                # another member count changes the skill policies' shapes only, not the VAE's or BC's
+                weights = {k: v for k, v in old.get("weights", {}).items() if old_m == new_m or k != "skills"}
     for part in parts:
         if part not in PARTS:
             raise ValueError(f"unknown part {part!r}; parts: {list(PARTS)}")
@@ -93,9 +92,11 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
     return meta_path
 
 
-def _with_ensemble(config: Any) -> Any:
-    """A stored model config with ``policy_ensemble`` filled in (checkpoints before it had one member)."""
-    return {"policy_ensemble": 1, **config} if isinstance(config, dict) else config
+def _split_ensemble(config: dict[str, Any]) -> tuple[dict[str, Any], int]:
+    """(a model config without ``policy_ensemble``, its member count); configs stored before the
+    field existed had one member."""
+    rest = dict(config)
+    return rest, rest.pop("policy_ensemble", 1)
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -110,7 +110,6 @@ class PolicyEnsemble(nn.Module):
 def make_policy(config: PolicyConfig, n_members: int = 1) -> nn.Module:
     """One :class:`GoalConditionedPolicy` (n_members 1: the reference's; checkpoint names
     ``policies.k.*``) or a :class:`PolicyEnsemble` (``policies.k.members.m.*``)."""
-    check_positive("n_members", n_members)
     return GoalConditionedPolicy(config) if n_members == 1 else PolicyEnsemble(config, n_members)
 
 

@@ -202,21 +202,23 @@ class _Sampler:
 
 def _step_losses(models: SkillModels, data: PreparedData, s: _Sampler, batches: dict, cfg: TrainConfig
                  ) -> tuple[dict, dict]:
-    """(losses by name, summed into the total; {ensemble member prefix: its action + done loss},
-    for per-member weight selection, empty for single policies)."""
+    """(losses by name, summed into the total; {policy parameter prefix: its (action, done)
+    losses}, whose weights are selected each on its own: ``policies.k`` for a single policy,
+    ``policies.k.members.m`` for an ensemble's members)."""
     out: dict[str, torch.Tensor] = {}
-    members: dict[str, torch.Tensor] = {}
+    units: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     for k in range(data.ds.n_tools):
         per_member = policy_member_losses(models, data, k, *batches[f"pol{k}"])
-        if len(per_member) > 1:
-            members.update({f"policies.{k}.members.{m}": la + ld for m, (la, ld) in enumerate(per_member)})
+        single = len(per_member) == 1
+        units.update({f"policies.{k}" if single else f"policies.{k}.members.{m}": pair
+                      for m, pair in enumerate(per_member)})
         out[f"action_{k}"] = torch.stack([la for la, _ in per_member]).mean()
         out[f"done_{k}"] = torch.stack([ld for _, ld in per_member]).mean()
         z_t, z_g = batches[f"feas{k}"]
         out[f"feas_{k}"] = feasibility_loss(models, k, z_t, z_g, s.label, s.weight)
     z_t, z_g, r = batches["reward"]
     out["reward"] = F.mse_loss(models.reward(z_t, z_g), r)
-    return out, members
+    return out, units
 
 
 def _total(losses: dict, cfg: TrainConfig) -> torch.Tensor:
@@ -297,11 +299,9 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
         m.requires_grad_(False)
     params = [p for n, p in models.named_parameters() if n.startswith(("policies.", "feasibility.", "reward."))]
     opt = torch.optim.Adam(params, lr=cfg.lr)
-    # Best weights by validation loss per module; an ensemble's members are chosen each on its own
-    # loss (their entries come from _step_losses and replace the policy's).
-    ensemble = models.config.policy_ensemble > 1
-    modules = {**({} if ensemble else {f"policies.{k}": (f"action_{k}", f"done_{k}") for k in range(K)}),
-               **{f"feasibility.{k}": (f"feas_{k}",) for k in range(K)}, "reward": ("reward",)}
+    # Best weights by validation loss per module; the policies' units (a policy, or each member of
+    # an ensemble) come from _step_losses.
+    modules = {**{f"feasibility.{k}": (f"feas_{k}",) for k in range(K)}, "reward": ("reward",)}
     best = {m: float("inf") for m in modules}
     best_state = copy.deepcopy(models.state_dict())
     n_train_tr = max(int(data.index.horizon[t].sum()) for t in train_s.tool_trajs)
@@ -327,14 +327,14 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
             bar.set_postfix(loss=f"{float(total.detach()):.3f}")
         models.eval()
         with torch.no_grad():
-            val_t, member_t = _step_losses(models, data, val_s, val_batches, cfg)
+            val_t, units_t = _step_losses(models, data, val_s, val_batches, cfg)
         val = {n: float(v) for n, v in val_t.items()}
         val["total"] = float(_total(val, cfg))
         logger.log("skills", epoch, "train", {n: v / steps for n, v in sums.items()})
         logger.log("skills", epoch, "val", val)
         state = models.state_dict()
         by_module = {mod: sum(val[n] for n in names) for mod, names in modules.items()}
-        by_module.update({mod: float(v) for mod, v in member_t.items()})
+        by_module.update({mod: float(la) + float(ld) for mod, (la, ld) in units_t.items()})
         for mod, v in by_module.items():
             if v < best.setdefault(mod, float("inf")):
                 best[mod] = v
@@ -384,7 +384,7 @@ def evaluate_skills(models: SkillModels, data: PreparedData, lat: _Latents, cfg:
             out[f"action_mse_member_mean/{names[k]}"] = float(np.mean(
                 [float(F.mse_loss(member(obs, goals)[0], target)) for member in members]))
         if recon is not None:
-            a_r, _ = models.policies[k](data.frames(pb.frame), recon.goal_images(pb.traj, pb.goal_frame))
+            a_r, _ = models.policies[k](obs, recon.goal_images(pb.traj, pb.goal_frame))
             out[f"action_mse_recon_goal/{names[k]}"] = float(F.mse_loss(a_r, target))
         out[f"done_acc/{names[k]}"] = float(((d > 0).float() == torch.from_numpy(pb.done)).float().mean())
         z_t, z_g = s.feasibility(k, noisy=False)
