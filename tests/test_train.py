@@ -267,8 +267,8 @@ def test_policy_ensemble_retrains_skills_on_a_run_and_bc_keeps_its_count(tiny_ru
 
 
 @pytest.mark.parametrize("extra", [{}, {"n_mined_neg": 8, "mined_steps": 3, "feas_after_reset_p": 0.5,
-                                    "n_cross_tool_neg": 8}],
-                         ids=["reference", "mined+after_reset+cross_tool"])
+                                    "n_cross_tool_neg": 8, "policy_shift": 2}],
+                         ids=["reference", "mined+after_reset+cross_tool+shift"])
 def test_training_is_reproducible(tmp_path, extra):
     make_synthetic_dataset(tmp_path / "d", n_traj=3, T=3, seed=0)
     cfg = TrainConfig(vae_epochs=1, skill_epochs=1, bc_epochs=1, batch_size=8, vae_batch_size=16, n_buffer_neg=16,
@@ -314,7 +314,10 @@ def test_cli_parser():
     cfg = config_from_args(build_parser().parse_args(
         ["--data", "d", "--out", "o", "--stage", "vae", "--epochs", "3", "--bc-epochs", "1", "--head-hidden", "1024,1024"]))
     assert (cfg.stage, cfg.vae_epochs, cfg.skill_epochs, cfg.bc_epochs, cfg.head_hidden) == ("vae", 3, 3, 1, (1024, 1024))
-    assert cfg.skill_by_stage == ()
+    assert cfg.skill_by_stage == () and cfg.policy_shift == 0
+    assert config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--policy-shift", "4"])).policy_shift == 4
+    with pytest.raises(ValueError, match="policy_shift"):
+        TrainConfig(policy_shift=-1)
     cfg = config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--skill-by-stage", "uncut=knife",
                                                       "cut=gripper"]))
     assert cfg.skill_by_stage == (("uncut", "knife"), ("cut", "gripper"))

@@ -47,6 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-ensemble", type=int, default=d.policy_ensemble,
                    help="members per skill policy, trained side by side and averaged at run time; steadies "
                         f"a skill against the training seed's luck (default {d.policy_ensemble}: one policy, the reference's)")
+    p.add_argument("--policy-shift", type=int, default=d.policy_shift,
+                   help="random-shift augmentation of the policies' training images (skill policies and BC), "
+                        "pixels per axis; observation and goal move together. Small demo sets overfit without "
+                        f"it (default {d.policy_shift}: off, the reference)")
     p.add_argument("--goal-recon-p", type=float, default=d.goal_recon_p,
                    help="probability of training a policy on its goal's VAE reconstruction, as the planner's "
                         f"decoded subgoals look (default {d.goal_recon_p})")
@@ -102,7 +106,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         bc_epochs=ep(a.bc_epochs, d.bc_epochs), vae_batch_size=a.vae_batch_size,
         vae_beta=a.vae_beta, batch_size=a.batch_size, lr=a.lr,
         n_buffer_neg=a.n_buffer_neg, n_random_neg=a.n_random_neg, head_hidden=a.head_hidden,
-        policy_strides=a.policy_strides, policy_ensemble=a.policy_ensemble, goal_recon_p=a.goal_recon_p,
+        policy_strides=a.policy_strides, policy_ensemble=a.policy_ensemble,
+        policy_shift=a.policy_shift, goal_recon_p=a.goal_recon_p,
         reward_relabel_p=a.reward_relabel_p, feas_after_reset_p=a.feas_after_reset_p,
         n_cross_tool_neg=a.n_cross_tool_neg, n_mined_neg=a.n_mined_neg, mined_steps=a.mined_steps,
         neg_latent_prior=a.neg_latent_prior, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories,

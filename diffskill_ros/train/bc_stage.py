@@ -12,6 +12,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from diffskill_ros.models.skill_set import SkillModels
+from diffskill_ros.train.augment import random_shift
 from diffskill_ros.train.config import TrainConfig
 from diffskill_ros.train.logs import RunLogger
 from diffskill_ros.train.prepared import PreparedData
@@ -20,9 +21,10 @@ from diffskill_ros.train.sampling import PolicyBatch, sample_policy_batch
 _VAL_N = 512
 
 
-def bc_loss(models: SkillModels, data: PreparedData, pb: PolicyBatch) -> tuple[torch.Tensor, torch.Tensor]:
-    """(action MSE over all A dims, done BCE)."""
-    a, d = models.bc(data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame))
+def bc_loss(models: SkillModels, data: PreparedData, pb: PolicyBatch, shift: int = 0
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(action MSE over all A dims, done BCE); images randomly shifted by up to ``shift`` pixels."""
+    a, d = models.bc(*random_shift([data.frames(pb.frame), data.goal_images(pb.traj, pb.goal_frame)], shift))
     return (F.mse_loss(a, data.actions[torch.from_numpy(pb.frame)]),
             F.binary_cross_entropy_with_logits(d, torch.from_numpy(pb.done)))
 
@@ -44,7 +46,7 @@ def train_bc(models: SkillModels, data: PreparedData, cfg: TrainConfig, logger: 
         bar = tqdm(range(steps), desc=f"bc {epoch + 1}/{cfg.bc_epochs}", disable=not cfg.progress, leave=False)
         for _ in bar:
             pb = sample_policy_batch(data.index, train_t, cfg.batch_size, rng, cfg.hindsight_p, data.done_orig)
-            la, ld = bc_loss(models, data, pb)
+            la, ld = bc_loss(models, data, pb, cfg.policy_shift)
             loss = cfg.w_action * la + cfg.w_done * ld
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -72,6 +72,9 @@ class TrainConfig:
         policy_ensemble: members per skill policy, trained side by side on the same batches
             and averaged at run time (1: the reference's single policy). Shapes only the skills
             stage: a run continued with 'bc' keeps the count its skills were trained with.
+        policy_shift: random-shift augmentation of the policies' training images (skill
+            policies and BC), pixels per axis (``train.augment.random_shift``: observation and
+            goal move together; not in the reference). 0 = off.
         max_trajectories: use only the first n files of the dataset (quick runs).
         skill_by_stage: (initial stage, skill) pairs: a demo whose configuration starts at that
             stage is used only if it is of that skill (the original's CutRearrange rule: knife
@@ -116,6 +119,7 @@ class TrainConfig:
     head_hidden: tuple[int, ...] = (256, 256, 256)
     policy_strides: tuple[int, ...] = (2, 2, 2, 1)
     policy_ensemble: int = 1
+    policy_shift: int = 0
     max_trajectories: int | None = None
     skill_by_stage: tuple[tuple[str, str], ...] = ()
     num_threads: int = 1
@@ -135,6 +139,8 @@ class TrainConfig:
             raise ValueError("need n_buffer_neg + n_random_neg > 0 (both >= 0)")
         if not self.vae_beta >= 0:
             raise ValueError(f"vae_beta must be >= 0, got {self.vae_beta}")
+        if not 0 <= self.policy_shift < 32:
+            raise ValueError(f"policy_shift must be in [0, 32) pixels, got {self.policy_shift}")
         if self.n_cross_tool_neg < 0:
             raise ValueError(f"n_cross_tool_neg must be >= 0, got {self.n_cross_tool_neg}")
         if self.n_mined_neg < 0 or self.mined_steps < 1 or self.mined_lr <= 0:

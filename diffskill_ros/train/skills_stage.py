@@ -21,6 +21,7 @@ from diffskill_ros.models.latent_prior import LatentPrior
 from diffskill_ros.models.policy import policy_members
 from diffskill_ros.models.skill_set import SkillModels
 from diffskill_ros.planning.config import PlannerConfig
+from diffskill_ros.train.augment import random_shift
 from diffskill_ros.train.config import TrainConfig
 from diffskill_ros.train.logs import RunLogger
 from diffskill_ros.train.mined import mine_feasible_pairs
@@ -95,13 +96,14 @@ def policy_goals(data: PreparedData, pb: PolicyBatch, recon: _Reconstructions | 
 
 
 def policy_member_losses(models: SkillModels, data: PreparedData, tool: int, pb: PolicyBatch,
-                         goals: torch.Tensor | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+                         goals: torch.Tensor | None = None, shift: int = 0) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """(action MSE over the tool's dims, done BCE) of each member of tool ``tool``'s policy (one
-    pair for a single policy) on one policy batch (goals default: the batch's goal images).
+    pair for a single policy) on one policy batch (goals default: the batch's goal images), the
+    images randomly shifted by up to ``shift`` pixels (``train.augment``; 0 = as they are).
     Members share the batch and are trained on their own losses, not on their average's."""
     lo, hi = models.config.action_slices[tool]
     goals = data.goal_images(pb.traj, pb.goal_frame) if goals is None else goals
-    obs = data.frames(pb.frame)
+    obs, goals = random_shift([data.frames(pb.frame), goals], shift)
     target = data.actions[torch.from_numpy(pb.frame)][:, lo:hi]
     done = torch.from_numpy(pb.done)
     out = []
@@ -208,7 +210,8 @@ def _step_losses(models: SkillModels, data: PreparedData, s: _Sampler, batches: 
     out: dict[str, torch.Tensor] = {}
     units: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     for k in range(data.ds.n_tools):
-        per_member = policy_member_losses(models, data, k, *batches[f"pol{k}"])
+        per_member = policy_member_losses(models, data, k, *batches[f"pol{k}"],
+                                          shift=cfg.policy_shift if models.training else 0)
         single = len(per_member) == 1
         units.update({f"policies.{k}" if single else f"policies.{k}.members.{m}": pair
                       for m, pair in enumerate(per_member)})
