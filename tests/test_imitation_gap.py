@@ -62,3 +62,12 @@ def test_cli_runs_the_trained_policies_and_writes_json_and_plot(demos_and_run, t
     assert "rolling_pin" in capsys.readouterr().out
     with pytest.raises(ValueError, match="not \\['knife'\\]"):
         measure(data, run, skills=["knife"], progress=False)
+
+
+def test_demos_select_files_and_unknown_ones_are_named(demos_and_run):
+    data, run = demos_and_run
+    (spat,) = [p.name for p in data.glob("*_spatula.npz")]
+    rows = measure(data, run, progress=False, demos=[spat])
+    assert [r.file for r in rows] == [spat]
+    with pytest.raises(ValueError, match="no demos"):
+        measure(data, run, progress=False, demos=["nope.npz"])

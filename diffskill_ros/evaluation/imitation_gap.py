@@ -91,7 +91,7 @@ def demo_start(env, data_dir: Path, name: str, tr) -> Any:
 
 def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | None = None,
             max_demos: int | None = None, done_threshold: float = 0.5, progress: bool = True,
-            policy=None) -> list[GapRow]:
+            policy=None, demos: Sequence[str] | None = None) -> list[GapRow]:
     """Run every selected demo's skill policy from the demo's start (module docstring).
 
     Both NIs are taken at the last policy (demo) step, before any tool reset.
@@ -102,6 +102,7 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
         max_demos: at most this many demos per skill (in file order).
         done_threshold: the executor's (``planning.config.ExecutorConfig``; above 1: never stop early).
         policy: ``planning.execute.PolicyFn`` factory, demo -> policy (default: the run's policies).
+        demos: only these file names (default: every demo of the selected skills).
     """
     import torch
     from tqdm import tqdm
@@ -124,6 +125,11 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
         raise ValueError(f"{run_dir} has policies for {list(tools)}, not {unknown}")
     names = sorted(Manifest.load(data_dir).trajectories)
     split = run_split(data_dir, run_dir, names)
+    if demos:
+        missing = sorted(set(demos) - set(names))
+        if missing:
+            raise ValueError(f"{data_dir}: no demos {missing[:3]} in its manifest")
+        names = [n for n in names if n in set(demos)]
     metas = {n: read_trajectory(data_dir / n).meta for n in names}
     chosen: list[str] = []
     for s in wanted:
@@ -201,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset directory (manifest.json)")
     p.add_argument("--models", required=True, help="training run or bundle directory")
     p.add_argument("--skills", nargs="+", help="skills to measure (default: every policy of the run)")
+    p.add_argument("--demos", nargs="+", help="only these demo file names (default: all of the skills)")
     p.add_argument("--max-demos", type=int, help="at most this many demos per skill (default: all)")
     p.add_argument("--done-threshold", type=float, default=0.5,
                    help="stop a skill once its done probability reaches this (default 0.5; above 1: never early)")
@@ -217,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
-    rows = measure(a.data, a.models, a.skills, a.max_demos, a.done_threshold, progress=not a.no_progress)
+    rows = measure(a.data, a.models, a.skills, a.max_demos, a.done_threshold, progress=not a.no_progress,
+                   demos=a.demos)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(rows)
