@@ -167,13 +167,17 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
 
 
 def summarize(rows: Sequence[GapRow]) -> list[dict[str, Any]]:
-    """Mean demo and policy NI per (skill, split, chain or not)."""
+    """Mean demo and policy NI per (skill, split, start kind: the stage's initial part, e.g.
+    'after_spatula' for chain demos)."""
+    from diffskill_ros.tasks.generators import STAGE_SEP
+
+    def key(r: GapRow) -> tuple[str, str, str]:
+        return r.skill, r.split or "?", r.stage.split(STAGE_SEP)[0]
     out = []
-    keys = sorted({(r.skill, r.split or "?", r.stage.startswith("after_")) for r in rows})
-    for skill, split, chain in keys:
-        sel = [r for r in rows if (r.skill, r.split or "?", r.stage.startswith("after_")) == (skill, split, chain)]
+    for skill, split, start in sorted({key(r) for r in rows}):
+        sel = [r for r in rows if key(r) == (skill, split, start)]
         d, p = np.array([r.demo_ni for r in sel]), np.array([r.policy_ni for r in sel])
-        out.append({"skill": skill, "split": split, "chain": chain, "n": len(sel), "demo_ni": float(d.mean()),
+        out.append({"skill": skill, "split": split, "start": start, "n": len(sel), "demo_ni": float(d.mean()),
                     "policy_ni": float(p.mean()), "gap": float((d - p).mean()),
                     "policy_reaches_half_of_demo": int(np.sum(p >= 0.5 * d))})
     return out
@@ -239,9 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         flag = "" if not r.start_error_m > START_TOLERANCE_M else f"  (start differs by {r.start_error_m:.4f} m)"
         print(f"{r.file:44s} {r.split or '?':5s} {r.demo_ni:6.3f} {r.policy_ni:6.3f} {r.policy_steps:5d}{flag}")
-    print(f"\n{'skill':14s} {'split':5s} {'chain':5s} {'n':>3s} {'demo':>6s} {'policy':>6s} {'gap':>6s}")
+    print(f"\n{'skill':14s} {'split':5s} {'start':16s} {'n':>3s} {'demo':>6s} {'policy':>6s} {'gap':>6s}")
     for s in summary:
-        print(f"{s['skill']:14s} {s['split']:5s} {str(s['chain']):5s} {s['n']:3d} {s['demo_ni']:6.3f} "
+        print(f"{s['skill']:14s} {s['split']:5s} {s['start']:16s} {s['n']:3d} {s['demo_ni']:6.3f} "
               f"{s['policy_ni']:6.3f} {s['gap']:6.3f}")
     print(f"\nwrote {out / 'imitation_gap.json'} and {out / 'imitation_gap.png'}")
     return 0
