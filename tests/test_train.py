@@ -329,7 +329,7 @@ def test_bench_train_smoke():
     r = bench_train(n_configs=2, horizon=4, vae_epochs=1, skill_epochs=1, bc_epochs=1)
     assert set(r["stages"]) == {"vae", "skills", "bc"}
     assert all(s["samples_per_s"] > 0 and s["wall_s"] > 0 for s in r["stages"].values())
-    assert r["projected_full_training_s"] > 0
+    assert r["projected_full_training_s"] > 0 and 0 < r["policy_shift_ms_per_batch"] < 1e4
 
 
 def test_policy_goals_swap_in_reconstructions_where_asked(tmp_path):

@@ -29,7 +29,7 @@ def bench_train(n_configs: int = 20, horizon: int = 50, tools: tuple[str, ...] =
 
     Returns:
         ``{"dataset": {...}, "stages": {stage: {"wall_s", "samples_per_s", "epochs", "s_per_epoch"}},
-        "projected_full_training_s", "metrics": held-out metrics}``.
+        "projected_full_training_s", "policy_shift_ms_per_batch", "metrics": held-out metrics}``.
     """
     from diffskill_ros.train.run import train_run
 
@@ -59,4 +59,23 @@ def bench_train(n_configs: int = 20, horizon: int = 50, tools: tuple[str, ...] =
                         "n_trajectories": m["n_trajectories"], "n_frames": m["n_frames"], "generate_s": gen_s},
             "num_threads": num_threads, "stages": stages, "total_wall_s": total,
             "projected_full_training_s": projected, "full_epochs": full,
+            "policy_shift_ms_per_batch": bench_random_shift(batch=TrainConfig().batch_size),
             "metrics": {k: v for k, v in m.items() if isinstance(v, float) and not k.endswith(("_wall_s", "_per_s"))}}
+
+
+def bench_random_shift(batch: int = 128, image_size: int = 64, pad: int = 4, repeats: int = 20) -> float:
+    """Milliseconds per ``train.augment.random_shift`` of one policy batch (observations and goals,
+    (batch, 4, H, W) each; best of ``repeats``): what ``--policy-shift`` adds to a policy step."""
+    import torch
+
+    from diffskill_ros.train.augment import random_shift
+
+    gen = torch.Generator().manual_seed(0)
+    obs, goal = torch.rand(batch, 4, image_size, image_size, generator=gen), torch.rand(
+        batch, 4, image_size, image_size, generator=gen)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        random_shift([obs, goal], pad, gen)
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e3
