@@ -49,8 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                         f"a skill against the training seed's luck (default {d.policy_ensemble}: one policy, the reference's)")
     p.add_argument("--policy-shift", type=int, default=d.policy_shift,
                    help="random-shift augmentation of the policies' training images (skill policies and BC), "
-                        "pixels per axis; observation and goal move together. Small demo sets overfit without "
-                        f"it (default {d.policy_shift}: off, the reference)")
+                        "pixels per axis; observation and goal move together. Hurt LiftSpread's spatula, whose goal "
+                        f"is a fixed place in the image (docs/RESULTS.md, session 27; default {d.policy_shift}: off, the reference)")
     p.add_argument("--goal-recon-p", type=float, default=d.goal_recon_p,
                    help="probability of training a policy on its goal's VAE reconstruction, as the planner's "
                         f"decoded subgoals look (default {d.goal_recon_p})")

@@ -4,9 +4,10 @@ Random shift (not in the reference): every sample's images are padded by ``pad``
 their edge values and cropped back at a uniformly drawn integer offset in [-pad, pad]^2. The
 observation and its goal move together, so what a policy must read off the pair (where the
 dough is against its goal, the tool against the dough) is unchanged, while the absolute pixel
-position it could memorise is not. Small-data image behaviour cloning overfits without it: on
-LiftSpread's 40 rolling-pin demos the pin's held-out action MSE stayed ~2.5x its training MSE
-(docs/RESULTS.md, session 27).
+position it could memorise is not. Measured on LiftSpread (docs/RESULTS.md, session 27) at 4
+pixels: it narrows the rolling pin's train / held-out action MSE gap but does not improve the pin
+in closed loop, and it breaks the spatula, whose goal is a place fixed in the camera's frame (its
+lift reached NI 0.5 on 4 of 20 test episodes instead of 18). Off by default.
 """
 
 from __future__ import annotations
