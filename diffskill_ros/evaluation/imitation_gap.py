@@ -108,7 +108,7 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
     from tqdm import tqdm
 
     from diffskill_ros.data.manifest import Manifest
-    from diffskill_ros.data.trajectory import read_trajectory
+    from diffskill_ros.data.trajectory import read_meta, read_trajectory
     from diffskill_ros.generate.jobs import get_env
     from diffskill_ros.losses import ShapeMetric
     from diffskill_ros.models.checkpoint import load_skill_models
@@ -130,7 +130,7 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
         if missing:
             raise ValueError(f"{data_dir}: no demos {missing[:3]} in its manifest")
         names = [n for n in names if n in set(demos)]
-    metas = {n: read_trajectory(data_dir / n).meta for n in names}
+    metas = {n: read_meta(data_dir / n) for n in names}  # metadata only; a demo is read in full when run
     chosen: list[str] = []
     for s in wanted:
         mine = [n for n in names if metas[n].skill == s]
