@@ -45,6 +45,12 @@ def split_by_trajectory(groups: np.ndarray, val_fraction: float = 0.1, seed: int
     return np.array(sorted(train), np.int64), np.array(sorted(val), np.int64)
 
 
+def tool_groups(metas) -> np.ndarray:
+    """(N,) int64 tool id of each trajectory's one-tool skill, -1 for multi-tool skills: the
+    groups :func:`split_by_trajectory` stratifies by."""
+    return np.array([-1 if m.single_tool_id is None else m.single_tool_id for m in metas], np.int64)
+
+
 @dataclass
 class DemoDataset:
     """All demonstrations of a dataset directory in memory (F frames, N trajectories).
@@ -179,8 +185,7 @@ class DemoDataset:
         A = trajs[0].actions.shape[1]
         actions = np.concatenate([np.concatenate([tr.actions, np.zeros((1, A), np.float32)]) for tr in trajs])
         is_tr = np.concatenate([np.r_[np.ones(tr.horizon, bool), False] for tr in trajs])
-        tool_id = np.array([-1 if tr.meta.single_tool_id is None else tr.meta.single_tool_id for tr in trajs],
-                           np.int64)
+        tool_id = tool_groups([tr.meta for tr in trajs])
         ds = cls(
             rgb=np.concatenate([tr.rgb for tr in trajs]),
             depth=np.concatenate([tr.depth for tr in trajs]),

@@ -56,20 +56,17 @@ class GapRow:
     ni_curve: tuple[float, ...]
 
 
-def run_split(data_dir: Path, run_dir: Path, names: Sequence[str]) -> dict[str, str] | None:
-    """{file: 'train' | 'val'} as the run's skills stage split ``names`` (None if unknown)."""
-    from diffskill_ros.data.dataset import split_by_trajectory
-    from diffskill_ros.data.trajectory import read_meta
+def run_split(run_dir: Path, metas: dict[str, Any]) -> dict[str, str] | None:
+    """{file: 'train' | 'val'} as the run's skills stage split the dataset of ``metas`` ({file:
+    TrajectoryMeta} of every manifest entry, in file order); None if that cannot be rebuilt."""
+    from diffskill_ros.data.dataset import split_by_trajectory, tool_groups
     from diffskill_ros.models.checkpoint import read_checkpoint_info
 
     cfg = read_checkpoint_info(run_dir).get("extra", {}).get("train_config_by_stage", {}).get("skills")
     if not cfg or cfg.get("skill_by_stage") or cfg.get("max_trajectories") is not None:
         return None  # a filtered dataset: its indices are not the manifest's
-    groups = []
-    for n in names:
-        tid = read_meta(data_dir / n).single_tool_id
-        groups.append(-1 if tid is None else tid)
-    train, val = split_by_trajectory(np.array(groups), float(cfg["val_fraction"]), int(cfg["split_seed"]))
+    names = list(metas)
+    train, val = split_by_trajectory(tool_groups(metas.values()), float(cfg["val_fraction"]), int(cfg["split_seed"]))
     return {**{names[i]: "train" for i in train}, **{names[i]: "val" for i in val}}
 
 
@@ -124,17 +121,20 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
     if unknown:
         raise ValueError(f"{run_dir} has policies for {list(tools)}, not {unknown}")
     names = sorted(Manifest.load(data_dir).trajectories)
-    split = run_split(data_dir, run_dir, names)
+    metas = {n: read_meta(data_dir / n) for n in names}  # metadata only; a demo is read in full when run
+    split = run_split(run_dir, metas)
     if demos:
         missing = sorted(set(demos) - set(names))
         if missing:
             raise ValueError(f"{data_dir}: no demos {missing[:3]} in its manifest")
         names = [n for n in names if n in set(demos)]
-    metas = {n: read_meta(data_dir / n) for n in names}  # metadata only; a demo is read in full when run
     chosen: list[str] = []
     for s in wanted:
         mine = [n for n in names if metas[n].skill == s]
         chosen += mine[:max_demos]
+    observe = lambda rgb, depth: models.observation(rgb, depth)[None]  # noqa: E731
+    ni = lambda e: float((e[0] - e[-1]) / e[0]) if e[0] > 0 else float("nan")  # noqa: E731
+    run_policy = models_policy(models)
     rows: list[GapRow] = []
     for n in tqdm(chosen, desc="imitation gap", disable=not progress):
         tr = read_trajectory(data_dir / n)
@@ -146,11 +146,10 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
         env.reset(conf)
         settle(env, int(m.extra.get("settle_steps", 0)))
         start = env.particles()
-        err = float(np.abs(start - tr.particles[0]).max()) if tr.particles is not None else float("nan")
+        err = float(np.abs(start - tr.particles[0]).max())
         metric = ShapeMetric(env.task.loss)
         metric.reset(start, np.asarray(conf.goal_particles), rng=0)
-        observe = lambda rgb, depth: models.observation(rgb, depth)[None]  # noqa: E731
-        act = models_policy(models) if policy is None else policy(tr)
+        act = run_policy if policy is None else policy(tr)
         ex = SkillExecutor(act, [tools.index(m.skill)], [observe(*env.goal_images())], env.action_dim,
                            ExecutorConfig(max_steps=tr.horizon, zero_steps=0, done_threshold=done_threshold))
         trace = execute_plan(env, ex, observe)
@@ -158,11 +157,10 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
         with torch.no_grad():
             pol = metric.distance_torch(torch.from_numpy(np.stack(acted).astype(np.float32)))
             demo = metric.distance_torch(torch.from_numpy(np.asarray(tr.particles, np.float32)))
-        ni = lambda e: float((e[0] - e[-1]) / e[0]) if e[0] > 0 else float("nan")  # noqa: E731
         pol = pol.numpy()
         rows.append(GapRow(n, m.skill, str(m.extra.get("stage", "")), None if split is None else split.get(n),
                            ni(demo.numpy()), ni(pol), int(sum(c.kind == "act" for c in trace.commands)), err,
-                           tuple(float((pol[0] - e) / pol[0]) for e in pol[::5])))
+                           tuple(ni(pol[:i + 1]) for i in range(0, len(pol), 5))))
     return rows
 
 
