@@ -361,3 +361,32 @@ def test_chain_demos_start_where_the_earlier_skill_left_the_dough(tmp_path, monk
     monkeypatch.setattr(jobs, "MAX_REPLAY_ERROR_M", -1.0)
     s = gen(skills=["rolling_pin"], after="spatula")
     assert s["failed"] == 1 and "other simulator code" in next(iter(s["errors"].values()))
+
+
+def test_skill_options_enter_the_hashes_only_when_on():
+    """Optional optimiser settings at their off values leave every hash as it was (datasets made
+    before they existed stay resumable); on, they change the dataset's hash and that skill's demo
+    hashes only; bad names and values fail before anything is written."""
+    from diffskill_ros.generate import plan_jobs
+    from diffskill_ros.generate.jobs import config_hash, job_settings_hash, skill_option_pairs
+    from diffskill_ros.trajopt.config import TrajOptConfig, hashed_settings
+    base = config_hash("Lift", "tiny", "fast", None, None, {"rolling_pin": 80})
+    assert config_hash("Lift", "tiny", "fast", None, None, {"rolling_pin": 80},
+                       skill_options={"rolling_pin": {"action_hold": 1, "smooth_weight": 0}}) == base
+    on = config_hash("Lift", "tiny", "fast", None, None, {"rolling_pin": 80},
+                     skill_options={"rolling_pin": {"action_hold": "5"}})
+    assert on != base
+    assert "action_hold" not in hashed_settings(TrajOptConfig())
+    assert hashed_settings(TrajOptConfig(action_hold=5))["action_hold"] == 5
+    jobs = plan_jobs("Lift", 1, ["spatula", "rolling_pin"], "/tmp/x", profile="tiny",
+                     skill_options={"rolling_pin": {"action_hold": 5}})
+    plain = plan_jobs("Lift", 1, ["spatula", "rolling_pin"], "/tmp/x", profile="tiny")
+    assert [j.options for j in jobs] == [(), (("action_hold", 5),)]
+    assert job_settings_hash(jobs[0]) == job_settings_hash(plain[0])
+    assert job_settings_hash(jobs[1]) != job_settings_hash(plain[1])
+    for bad in ({"x": 1}, {"action_hold": "2.5"}, {"action_hold": 0}, {"smooth_weight": "nan"}):
+        with pytest.raises(ValueError):
+            skill_option_pairs(bad)
+    with pytest.raises(ValueError, match="skill_options names skills"):
+        generate("Lift", 1, "/tmp/never-made", skills=["spatula"], profile="tiny",
+                 skill_options={"knife": {"action_hold": 2}})

@@ -164,3 +164,41 @@ def test_rest_steps_score_the_dough_where_it_comes_to_rest(lift):
     for _ in range(4):
         env.step(np.zeros(task.action_dim))
     assert math.isclose(metric.normalized_improvement(env.particles()), r.normalized_improvement, abs_tol=1e-4)
+
+
+def test_action_hold_optimises_held_rows(lift):
+    """With action_hold h the result is piecewise constant in blocks of h steps (the last block
+    cut at T), it still lowers the loss, and the loss it reports is that of its actions."""
+    task, env, conf = lift
+    T, h = 11, 4
+    cfg = TrajOptConfig.fast(task, iterations=3, lr=0.25, schedule="constant", settle_steps=2, action_hold=h)
+    res = solve(env, conf, "spatula", cfg, horizon=T)
+    a = res.actions
+    assert a.shape == (T, task.action_dim)
+    for j in range(0, T, h):
+        assert (a[j:j + h] == a[j]).all()
+    changes = set(np.abs(np.diff(a, axis=0)).sum(1).nonzero()[0].tolist())  # a[t+1] != a[t]
+    assert changes <= {h - 1, 2 * h - 1}                                        # only between blocks
+    assert np.abs(a).max() > 0 and res.best_loss < res.initial_loss
+    with pytest.raises(ValueError):
+        TrajOptConfig(action_hold=0)
+    with pytest.raises(ValueError):
+        TrajOptConfig(smooth_weight=float("nan"))
+
+
+def test_smooth_weight_penalises_action_changes(lift):
+    """The smoothness term's gradient makes the actions change less from step to step than the
+    same optimisation without it, and it is part of the reported loss."""
+    task, env, conf = lift
+    T = 8
+    base = TrajOptConfig.fast(task, iterations=3, lr=0.25, schedule="constant", settle_steps=1)
+
+    def tv(cfg):
+        r = solve(env, conf, "spatula", cfg, horizon=T)
+        return float((np.diff(r.actions, axis=0) ** 2).sum()), r
+
+    tv0, r0 = tv(base)
+    tv1, r1 = tv(base.replace(smooth_weight=50.0))
+    assert tv1 < 0.5 * tv0
+    # iteration 0 has zero actions: the term is 0 there, so the first losses agree
+    assert r1.losses[0] == pytest.approx(r0.losses[0], rel=1e-6)

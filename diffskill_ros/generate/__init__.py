@@ -25,7 +25,8 @@ import time
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
-from diffskill_ros.generate.jobs import GENERATOR_VERSION, Job, config_hash, get_env, make_demo, run_job
+from diffskill_ros.generate.jobs import (GENERATOR_VERSION, Job, config_hash, get_env, make_demo, run_job,
+                                        skill_option_pairs)
 
 __all__ = ["GENERATOR_VERSION", "Job", "config_hash", "get_env", "make_demo", "run_job", "plan_jobs", "generate",
            "default_skills"]
@@ -41,18 +42,21 @@ def plan_jobs(task: str, configs: int, skills: Sequence[str], out: str, profile:
               iterations: int | None = None, split: str = "train", seed: int = 0, start: int = 0,
               torch_threads: int | None = 1, progress: bool = False, horizon: int | None = None,
               skill_iterations: Mapping[str, int] | None = None,
-              indices: Sequence[int] | None = None, after: str | None = None) -> list[Job]:
+              indices: Sequence[int] | None = None, after: str | None = None,
+              skill_options: Mapping[str, Mapping[str, float]] | None = None) -> list[Job]:
     """All jobs of a dataset, configuration-major (config 0 every skill, then config 1, ...).
 
-    ``skill_iterations`` (skill -> Adam iterations) overrides ``iterations`` for those skills.
+    ``skill_iterations`` (skill -> Adam iterations) overrides ``iterations`` for those skills;
+    ``skill_options`` (skill -> {field: value}) sets those skills' ``Job.options``.
     ``indices`` (the configurations, e.g. from ``tasks.generators.indices_with_stages``) replaces
     ``start .. start + configs - 1``. ``after``: every job is a chain job starting after that
     skill's demo (``Job.after``).
     """
     per = dict(skill_iterations or {})
+    opts = {k: skill_option_pairs(v) for k, v in dict(skill_options or {}).items()}
     idx = list(range(start, start + configs)) if indices is None else [int(i) for i in indices]
     return [Job(task, split, i, seed, s, profile, preset, per.get(s, iterations), str(out), torch_threads, progress,
-                horizon, after)
+                horizon, after, opts.get(s, ()))
             for i in idx for s in skills]
 
 
@@ -126,7 +130,8 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
              progress: bool = True, log: Callable[[str], None] | None = None, horizon: int | None = None,
              torch_threads: int | None = 1, skill_iterations: Mapping[str, int] | None = None,
              reuse: Sequence[str | os.PathLike] = (), stages: Sequence[str] | None = None,
-             after: str | None = None, after_min_ni: float | None = None) -> dict:
+             after: str | None = None, after_min_ni: float | None = None,
+             skill_options: Mapping[str, Mapping[str, float]] | None = None) -> dict:
     """Generate (or resume) a demonstration dataset.
 
     Args:
@@ -161,6 +166,9 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
             normalized improvement below this (a failed first skill leaves the dough where no plan
             that succeeds goes on from; LiftSpread session 25: after a spatula demo below 0.5 the
             pin's demos reached -1.0 to 0.07). ``configs`` still counts them.
+        skill_options: skill -> {optimiser field: value} for those skills, among
+            ``trajopt.config.OPTIONAL_DEFAULTS`` (e.g. {'rolling_pin': {'action_hold': 5}});
+            part of the dataset's config hash when non-empty, and of those skills' demo hashes.
 
     Returns:
         {'out', 'total', 'skipped', 'reused', 'done', 'failed', 'errors', 'wall_s'}.
@@ -175,9 +183,12 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     # Checked against the task's skills, not this run's: a run of some skills may fill a dataset
     # whose hash names another skill's iterations.
     known = default_skills(task)
-    unknown = sorted(set(skill_iterations or {}) - set(known))
-    if unknown:
-        raise ValueError(f"skill_iterations names skills {unknown} that {task} does not have ({known})")
+    for name, per in (("skill_iterations", skill_iterations), ("skill_options", skill_options)):
+        unknown = sorted(set(per or {}) - set(known))
+        if unknown:
+            raise ValueError(f"{name} names skills {unknown} that {task} does not have ({known})")
+    for v in dict(skill_options or {}).values():
+        skill_option_pairs(v)  # unknown fields and bad values fail here, before the manifest
     if after is not None:
         if after not in known:
             raise ValueError(f"after={after!r} is not a skill of {task} ({known})")
@@ -191,7 +202,7 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
         from diffskill_ros.tasks.generators import indices_with_stages
         indices = indices_with_stages(load_task(task), split, stages, configs, start, seed, profile)
         log(f"stages {list(stages)}: configurations {indices[0]}..{indices[-1]} of {split} ({len(indices)})")
-    chash = config_hash(task, profile, preset, iterations, horizon, skill_iterations)
+    chash = config_hash(task, profile, preset, iterations, horizon, skill_iterations, skill_options=skill_options)
     Manifest.open(out, task=task, generator_version=GENERATOR_VERSION, sim_profile=profile, config_hash=chash)
     scan = reconcile(out)
     if scan.corrupt or scan.temp_files or scan.unlisted:
@@ -203,7 +214,8 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     in_process = ray_address is None and workers <= 0
     jobs_all = plan_jobs(task, configs, skills, out, profile, preset, iterations, split, seed, start,
                          torch_threads=torch_threads, progress=progress and in_process, horizon=horizon,
-                         skill_iterations=skill_iterations, indices=indices, after=after)
+                         skill_iterations=skill_iterations, indices=indices, after=after,
+                         skill_options=skill_options)
     if after is not None:
         missing = sorted({j.after_filename for j in jobs_all if not manifest.is_finished(out, j.after_filename)})
         if missing:

@@ -29,6 +29,10 @@ def _gen_parser() -> argparse.ArgumentParser:
     p.add_argument("--iters", type=int, default=None, help="Adam iterations (default: the preset's)")
     p.add_argument("--skill-iters", nargs="+", default=None, metavar="SKILL=N",
                    help="Adam iterations for some skills, overriding --iters for them (e.g. rolling_pin=80)")
+    p.add_argument("--skill-opt", nargs="+", default=None, metavar="SKILL:FIELD=V",
+                   help="optimiser settings for some skills: action_hold (steps each action is held, 1 = every "
+                        "step free) or smooth_weight (weight of sum_t ||a_t+1 - a_t||^2, 0 = off), e.g. "
+                        "rolling_pin:action_hold=5; part of the dataset's config hash")
     p.add_argument("--reuse", nargs="+", default=(), metavar="DIR",
                    help="copy finished demos of the same jobs made with the same settings from these datasets "
                         "instead of recomputing them (e.g. the spatula demos when only --skill-iters "
@@ -96,6 +100,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"--skill-iters wants SKILL=N with N >= 1, got {item!r}", file=sys.stderr)
             return 2
         skill_iters[name] = int(n)
+    skill_opts: dict = {}
+    for item in a.skill_opt or []:
+        name, _, rest = item.partition(":")
+        field, _, val = rest.partition("=")
+        if not name or not field or not val:
+            print(f"--skill-opt wants SKILL:FIELD=VALUE (e.g. rolling_pin:action_hold=5), got {item!r}",
+                  file=sys.stderr)
+            return 2
+        skill_opts.setdefault(name, {})[field] = val
     out = a.out or f"data/{a.task}_{a.profile}"
     try:
         summary = generate(a.task, a.configs, out, skills=skills, workers=a.workers, profile=a.profile,
@@ -103,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                            ray_address=a.ray_address, progress=not a.no_progress,
                            horizon=a.horizon, skill_iterations=skill_iters or None, reuse=a.reuse,
                            stages=a.stages, after=a.after,
-                           after_min_ni=a.after_min_ni)
+                           after_min_ni=a.after_min_ni, skill_options=skill_opts or None)
     except (ValueError, FileNotFoundError) as e:
         print(str(e), file=sys.stderr)
         return 2

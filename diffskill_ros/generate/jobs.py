@@ -53,6 +53,8 @@ class Job:
         after: a chain's second skill: start where ``after``'s demo of the same configuration (in
             ``out``) leaves the dough, replayed and followed by the executor's tool reset
             (:func:`chain_configuration`); None = from the configuration's own start.
+        options: (field, value) pairs of this skill's optimiser settings among
+            ``trajopt.config.OPTIONAL_DEFAULTS`` (e.g. (('action_hold', 5),)), sorted by field.
     """
 
     task: str
@@ -68,6 +70,7 @@ class Job:
     progress: bool = False
     horizon: int | None = None
     after: str | None = None
+    options: tuple = ()
 
     @property
     def filename(self) -> str:
@@ -92,10 +95,37 @@ class Job:
 def trajopt_config(task, job: Job):
     """The :class:`~diffskill_ros.trajopt.TrajOptConfig` a job runs with."""
     from diffskill_ros.trajopt.config import preset
-    kw = {"seed": job.optimizer_seed(), "progress": job.progress}
+    kw = {"seed": job.optimizer_seed(), "progress": job.progress, **dict(job.options)}
     if job.iterations is not None:
         kw["iterations"] = int(job.iterations)
     return preset(job.preset, task, **kw)
+
+
+def skill_option_pairs(options) -> tuple:
+    """A mapping field -> value of optimiser settings as sorted (field, value) pairs, checked
+    against ``trajopt.config.OPTIONAL_DEFAULTS`` and cast to the default's type.
+
+    Raises:
+        ValueError: an unknown field or a value of the wrong kind.
+    """
+    from diffskill_ros.trajopt.config import OPTIONAL_DEFAULTS
+    out = []
+    for k, v in sorted(dict(options or {}).items()):
+        if k not in OPTIONAL_DEFAULTS:
+            raise ValueError(f"unknown optimiser option {k!r}; options: {sorted(OPTIONAL_DEFAULTS)}")
+        kind = type(OPTIONAL_DEFAULTS[k])
+        want = "an integer" if kind is int else "a number"
+        try:
+            x = float(v)
+            val = kind(x)
+        except (TypeError, ValueError):
+            raise ValueError(f"optimiser option {k} wants {want}, got {v!r}") from None
+        if val != x:
+            raise ValueError(f"optimiser option {k} wants {want}, got {v!r}")
+        out.append((k, val))
+    from diffskill_ros.trajopt.config import TrajOptConfig
+    TrajOptConfig(**dict(out))  # its own range checks (action_hold >= 1, smooth_weight >= 0)
+    return tuple(out)
 
 
 def _hashed_task(task, skill: str | None = None, generator: bool = True) -> dict:
@@ -119,30 +149,45 @@ def _hashed_task(task, skill: str | None = None, generator: bool = True) -> dict
 
 
 def config_hash(task_name: str, profile: str, preset: str, iterations: int | None, horizon: int | None = None,
-                skill_iterations=None, skill: str | None = None, generator: bool = True) -> str:
+                skill_iterations=None, skill: str | None = None, generator: bool = True,
+                options=(), skill_options=None) -> str:
     """SHA-256 (16 hex) of the task config, the profile, the horizon and the optimiser settings (seed excluded).
 
-    ``skill_iterations`` (skill -> iterations) enters the hash only when non-empty, so datasets
-    made without it keep their hash (and stay resumable). ``skill``: the hash of the settings
-    that one skill's demos depend on (:func:`_hashed_task`); None = the whole dataset's.
-    ``generator=False``: without the task's generator parameters.
+    ``skill_iterations`` (skill -> iterations) and ``skill_options`` (skill -> {field: value},
+    :data:`~diffskill_ros.trajopt.config.OPTIONAL_DEFAULTS` fields) enter the hash only when
+    non-empty, so datasets made without them keep their hash (and stay resumable); so does an
+    optional optimiser field at its off value (``trajopt.config.hashed_settings``). ``options``:
+    one skill's optional settings, applied to the optimiser settings hashed (a job's hash).
+    ``skill``: the hash of the settings that one skill's demos depend on (:func:`_hashed_task`);
+    None = the whole dataset's. ``generator=False``: without the task's generator parameters.
     """
     from diffskill_ros.config import PROFILES
     from diffskill_ros.tasks import load_task
+    from diffskill_ros.trajopt.config import hashed_settings
     from diffskill_ros.trajopt.config import preset as make_preset
     task = load_task(task_name)
-    cfg = make_preset(preset, task, **({} if iterations is None else {"iterations": int(iterations)}))
+    kw = dict(options)
+    if iterations is not None:
+        kw["iterations"] = int(iterations)
+    cfg = make_preset(preset, task, **kw)
     d = {"task": _hashed_task(task, skill, generator), "profile": to_dict(PROFILES[profile]), "horizon": horizon or task.horizon,
-         "trajopt": {k: v for k, v in asdict(cfg).items() if k not in ("seed", "progress", "torch_threads")}}
+         "trajopt": hashed_settings(cfg)}
     if skill_iterations:
         d["skill_iterations"] = {k: int(v) for k, v in sorted(dict(skill_iterations).items())}
+    from diffskill_ros.trajopt.config import OPTIONAL_DEFAULTS
+    per = {k: {f: x for f, x in skill_option_pairs(v) if x != OPTIONAL_DEFAULTS[f]}
+           for k, v in sorted(dict(skill_options or {}).items())}
+    per = {k: v for k, v in per.items() if v}
+    if per:
+        d["skill_options"] = per
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def job_settings_hash(job: Job) -> str:
     """The config hash of a dataset made with this job's settings for every skill, counting only
     the contact terms of its own skill (``config_hash(skill=...)``); recorded in every demo."""
-    return config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill)
+    return config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill,
+                       options=job.options)
 
 
 def demo_inputs_hash(job: Job, conf=None) -> str:
@@ -167,7 +212,7 @@ def demo_inputs_hash(job: Job, conf=None) -> str:
         from diffskill_ros.tasks.generators import make_configuration
         conf = make_configuration(load_task(job.task), job.split, job.index, job.seed, job.profile)
     settings = config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill,
-                           generator=False)
+                           generator=False, options=job.options)
     parts = [settings, job.optimizer_seed(), conf.content_sha256()]
     if job.after is not None:
         from diffskill_ros.data.trajectory import read_meta
@@ -305,6 +350,7 @@ def make_demo(job: Job, chash: str):
         optimizer_loss=float(res.best_loss), normalized_improvement=ni, wall_time_s=float(wall),
         extra={"preset": job.preset, "iterations": int(res.iterations), "lr": cfg.lr, "schedule": cfg.schedule,
                "subsample": cfg.subsample, "step_stride": cfg.step_stride, "optimizer_seed": cfg.seed,
+               "action_hold": int(cfg.action_hold), "smooth_weight": float(cfg.smooth_weight),
                "best_iteration": int(res.best_iteration), "restart": res.restart,
                "initial_loss": float(res.initial_loss), "optimizer_ni": float(res.normalized_improvement),
                "stage": conf.stage, "configuration_generator": conf.generator_version,

@@ -47,6 +47,14 @@ class TrajOptConfig:
         progress: show a tqdm progress bar (iteration, loss, normalized improvement).
         torch_threads: torch intra-op threads during optimisation (default 1: the batched Sinkhorn
             ran 2-10x slower with 2 threads on the shared 2-core machine; None = leave as is).
+        action_hold: steps each optimised action is held for: Adam moves ceil(T / action_hold)
+            rows, each repeated ``action_hold`` times (1 = every step free, the reference). Held
+            actions are piecewise constant, so a per-step policy can imitate them: LiftSpread's
+            free-step pin demos change spin and slide by ~0.25 per step in contact, flipping sign
+            on a quarter of the steps, and a policy regressed on them outputs their mean
+            (docs/RESULTS.md, session 27).
+        smooth_weight: weight of the action-smoothness term sum_t ||a_{t+1} - a_t||^2 over the
+            (T, A) normalized actions, added to the objective (0 = off, the reference).
     """
 
     iterations: int = 200
@@ -64,6 +72,8 @@ class TrajOptConfig:
     seed: int = 0
     progress: bool = False
     torch_threads: int | None = 1
+    action_hold: int = 1
+    smooth_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.iterations < 0 or self.lr <= 0 or self.lr_final <= 0:
@@ -78,6 +88,10 @@ class TrajOptConfig:
             raise ValueError(f"select must be 'loss' or 'metric', got {self.select!r}")
         if self.subsample < 1 or self.step_stride < 1 or self.settle_steps < 0 or self.rest_steps < 0:
             raise ValueError("subsample and step_stride must be >= 1, settle_steps and rest_steps >= 0")
+        if int(self.action_hold) != self.action_hold or self.action_hold < 1:
+            raise ValueError(f"action_hold must be an integer >= 1, got {self.action_hold!r}")
+        if not self.smooth_weight >= 0:  # also refuses NaN
+            raise ValueError(f"smooth_weight must be >= 0, got {self.smooth_weight!r}")
 
     def replace(self, **kw) -> "TrajOptConfig":
         """A copy with some fields changed."""
@@ -110,6 +124,23 @@ FAST_SUBSAMPLE = 200
 FAST_STRIDE = 5
 
 PRESETS = ("fast", "reference")
+
+#: Fields added after datasets were made with the optimiser, at their off values: a config hash
+#: leaves a field out at this value, so the datasets made before it existed keep their hash (and
+#: stay resumable and reusable). These are also the settings ``generate --skill-opt`` may set per skill.
+OPTIONAL_DEFAULTS: dict[str, int | float] = {"action_hold": 1, "smooth_weight": 0.0}
+
+
+def hashed_settings(cfg: TrajOptConfig) -> dict:
+    """The fields of ``cfg`` a demo depends on, as config hashes see them: without the seed,
+    progress bar and threads, and without :data:`OPTIONAL_DEFAULTS` fields at their off values."""
+    d = dataclasses.asdict(cfg)
+    for k in ("seed", "progress", "torch_threads"):
+        d.pop(k)
+    for k, off in OPTIONAL_DEFAULTS.items():
+        if d[k] == off:
+            d.pop(k)
+    return d
 
 
 def preset(name: str, task: TaskConfig | str, **kw) -> TrajOptConfig:

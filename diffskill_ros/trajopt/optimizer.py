@@ -1,7 +1,9 @@
 """Gradient-based trajectory optimisation through the differentiable simulator (reference section 3).
 
-Adam over an open-loop (T, A) normalized action sequence; after each step the actions are
-clamped to [-1, 1] and multiplied by the skill's action mask; the lowest-loss iterate is kept.
+Adam over an open-loop (T, A) normalized action sequence (or its ceil(T / h) free rows, each held
+for h steps: ``TrajOptConfig.action_hold``); after each step the actions are clamped to [-1, 1]
+and multiplied by the skill's action mask; the lowest-loss iterate is kept. The objective may add
+an action-smoothness term (``TrajOptConfig.smooth_weight``).
 One iteration = a differentiable rollout (``DoughEnv.rollout``), the batched objective
 (:class:`~diffskill_ros.trajopt.losses.SkillObjective`), and the backward pass, split so that the
 loss's own backward (down to the particle states) and the simulator's backward are timed apart.
@@ -148,14 +150,20 @@ def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarra
 
     mask = torch.from_numpy(mask_np).to(torch.float64)
     a0 = np.zeros((T, task.action_dim), np.float32) if init is None else np.asarray(init, np.float32)
-    a = torch.tensor(a0, dtype=torch.float64).clamp(-1, 1).mul(mask).requires_grad_(True)
+    hold = int(cfg.action_hold)
+    # The free rows: row j drives steps j*hold .. j*hold + hold - 1 (see TrajOptConfig.action_hold).
+    b = torch.tensor(a0[::hold], dtype=torch.float64).clamp(-1, 1).mul(mask).requires_grad_(True)
+
+    def expand(rows: torch.Tensor) -> torch.Tensor:
+        """(ceil(T / hold), A) free rows -> (T, A) per-step actions."""
+        return rows if hold == 1 else rows.repeat_interleave(hold, dim=0)[:T]
     rest = torch.zeros((cfg.rest_steps, task.action_dim), dtype=torch.float64)  # see TrajOptConfig.rest_steps
-    opt = torch.optim.Adam([a], lr=cfg.lr, betas=cfg.betas)
+    opt = torch.optim.Adam([b], lr=cfg.lr, betas=cfg.betas)
     K = cfg.iterations
     tm = dict(forward=0.0, backward=0.0, loss=0.0, metric=0.0, total=0.0)
     losses: list[float] = []
     nis: list[float] = []
-    best = (math.inf, 0, a.detach().clone(), float("nan"))
+    best = (math.inf, 0, b.detach().clone(), float("nan"))  # (key, iteration, free rows, NI)
     t_start = time.perf_counter()
     bar = tqdm(total=K + 1, desc=desc, disable=not cfg.progress, leave=False, dynamic_ncols=True)
     lr_scale = 1.0
@@ -168,13 +176,14 @@ def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarra
             for g in opt.param_groups:
                 g["lr"] = lr * lr_scale
             t0 = time.perf_counter()
+            a = expand(b)
             try:
                 states, tools = env.rollout(torch.cat([a, rest]) if cfg.rest_steps else a, state=start, still=still)
             except SimulationDiverged:
                 # Back off: return to the best iterate with half the step size.
                 lr_scale *= 0.5
                 with torch.no_grad():
-                    a.copy_(best[2])
+                    b.copy_(best[2])
                 losses.append(float("nan"))
                 nis.append(float("nan"))
                 bar.update(1)
@@ -187,15 +196,18 @@ def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarra
             if it < K:
                 opt.zero_grad()
                 parts.total.backward(retain_graph=True)
+            smooth = None
+            if cfg.smooth_weight > 0:
+                smooth = cfg.smooth_weight * (a[1:] - a[:-1]).pow(2).sum()
             t2 = time.perf_counter()
             ni = metric.normalized_improvement(xs[-1].detach().to(torch.float32).numpy())
             t3 = time.perf_counter()
-            loss = float(parts.total.detach())
+            loss = float(parts.total.detach()) + (0.0 if smooth is None else float(smooth.detach()))
             losses.append(loss)
             nis.append(ni)
             key = -ni if cfg.select == "metric" else loss
             if key < best[0]:
-                best = (key, it, a.detach().clone(), ni)
+                best = (key, it, b.detach().clone(), ni)
             if it < K:
                 outs, grads = [], []
                 for s, x in zip(states[1:], xs[1:]):
@@ -205,12 +217,15 @@ def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarra
                 if v_last.grad is not None:
                     outs.append(states[-1].v)
                     grads.append(v_last.grad)
+                if smooth is not None:  # one backward pass: ``a``'s graph is shared with the rollout's
+                    outs.append(smooth)
+                    grads.append(torch.ones_like(smooth))
                 torch.autograd.backward(outs, grads)
-                if a.grad is not None:
-                    a.grad.nan_to_num_(0.0, 0.0, 0.0)
+                if b.grad is not None:
+                    b.grad.nan_to_num_(0.0, 0.0, 0.0)
                 opt.step()
                 with torch.no_grad():
-                    a.clamp_(-1.0, 1.0).mul_(mask)
+                    b.clamp_(-1.0, 1.0).mul_(mask)
             t4 = time.perf_counter()
             tm["forward"] += t1 - t0
             tm["loss"] += t2 - t1
@@ -225,7 +240,7 @@ def optimize_actions(env, skill: str | None, cfg: TrajOptConfig, goal: np.ndarra
     tm["total"] = time.perf_counter() - t_start
     finite = [l for l in losses if math.isfinite(l)]
     best_loss = losses[best[1]] if best[1] < len(losses) else math.inf
-    return TrajOptResult(actions=best[2].numpy().astype(np.float32), mask=mask_np, best_loss=float(best_loss),
+    return TrajOptResult(actions=expand(best[2]).numpy().astype(np.float32), mask=mask_np, best_loss=float(best_loss),
                          best_iteration=int(best[1]), initial_loss=float(finite[0]) if finite else math.inf,
                          normalized_improvement=float(best[3]), losses=losses, nis=nis, timings=tm,
                          iterations=K)
