@@ -390,3 +390,7 @@ def test_skill_options_enter_the_hashes_only_when_on():
     with pytest.raises(ValueError, match="skill_options names skills"):
         generate("Lift", 1, "/tmp/never-made", skills=["spatula"], profile="tiny",
                  skill_options={"knife": {"action_hold": 2}})
+    assert cli_main(["--task", "Lift", "--configs", "1", "--skill-opt", "rolling_pin", "--out", "/tmp/never-made"]) == 2
+    assert cli_main(["--task", "Lift", "--configs", "1", "--skill-opt", "rolling_pin:foo=1",
+                     "--out", "/tmp/never-made"]) == 2
+    assert not Path("/tmp/never-made").exists()

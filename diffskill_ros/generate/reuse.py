@@ -67,7 +67,8 @@ def find_reusable(job: Job, dataset_hash: str, manifests: Sequence[tuple[Path, o
             inputs_hash = inputs_hash or demo_inputs_hash(job)
             if mt.extra.get("demo_inputs_hash") != inputs_hash:
                 if log:
-                    log(f"reuse: {d / job.filename} refused: it started after another {job.after} demo")
+                    log(f"reuse: {d / job.filename} refused: made with other settings, or after another "
+                        f"{job.after} demo (demo inputs hash {mt.extra.get('demo_inputs_hash')} != {inputs_hash})")
                 continue
             return d / job.filename, entry.sha256, mt, tr.horizon
         if mt.config_hash not in want_hashes and mt.extra.get("skill_config_hash") not in want_hashes:
