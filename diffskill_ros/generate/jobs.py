@@ -12,7 +12,7 @@ import os
 import time
 import traceback
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -106,9 +106,9 @@ def skill_option_pairs(options) -> tuple:
     against ``trajopt.config.OPTIONAL_DEFAULTS`` and cast to the default's type.
 
     Raises:
-        ValueError: an unknown field or a value of the wrong kind.
+        ValueError: an unknown field, a value of the wrong kind, or one out of the field's range.
     """
-    from diffskill_ros.trajopt.config import OPTIONAL_DEFAULTS
+    from diffskill_ros.trajopt.config import OPTIONAL_DEFAULTS, TrajOptConfig
     out = []
     for k, v in sorted(dict(options or {}).items()):
         if k not in OPTIONAL_DEFAULTS:
@@ -123,7 +123,6 @@ def skill_option_pairs(options) -> tuple:
         if val != x:
             raise ValueError(f"optimiser option {k} wants {want}, got {v!r}")
         out.append((k, val))
-    from diffskill_ros.trajopt.config import TrajOptConfig
     TrajOptConfig(**dict(out))  # its own range checks (action_hold >= 1, smooth_weight >= 0)
     return tuple(out)
 
@@ -163,7 +162,7 @@ def config_hash(task_name: str, profile: str, preset: str, iterations: int | Non
     """
     from diffskill_ros.config import PROFILES
     from diffskill_ros.tasks import load_task
-    from diffskill_ros.trajopt.config import hashed_settings
+    from diffskill_ros.trajopt.config import OPTIONAL_DEFAULTS, hashed_settings
     from diffskill_ros.trajopt.config import preset as make_preset
     task = load_task(task_name)
     kw = dict(options)
@@ -174,7 +173,6 @@ def config_hash(task_name: str, profile: str, preset: str, iterations: int | Non
          "trajopt": hashed_settings(cfg)}
     if skill_iterations:
         d["skill_iterations"] = {k: int(v) for k, v in sorted(dict(skill_iterations).items())}
-    from diffskill_ros.trajopt.config import OPTIONAL_DEFAULTS
     per = {k: {f: x for f, x in skill_option_pairs(v) if x != OPTIONAL_DEFAULTS[f]}
            for k, v in sorted(dict(skill_options or {}).items())}
     per = {k: v for k, v in per.items() if v}
