@@ -382,6 +382,7 @@ def test_skill_options_enter_the_hashes_only_when_on():
                      skill_options={"rolling_pin": {"action_hold": 5}})
     plain = plan_jobs("Lift", 1, ["spatula", "rolling_pin"], "/tmp/x", profile="tiny")
     assert [j.options for j in jobs] == [(), (("action_hold", 5),)]
+    assert skill_option_pairs({"action_hold": "1", "smooth_weight": 0.5}) == (("smooth_weight", 0.5),)  # off dropped
     assert job_settings_hash(jobs[0]) == job_settings_hash(plain[0])
     assert job_settings_hash(jobs[1]) != job_settings_hash(plain[1])
     for bad in ({"x": 1}, {"action_hold": "2.5"}, {"action_hold": 0}, {"smooth_weight": "nan"}):

@@ -187,8 +187,6 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
         unknown = sorted(set(per or {}) - set(known))
         if unknown:
             raise ValueError(f"{name} names skills {unknown} that {task} does not have ({known})")
-    for v in dict(skill_options or {}).values():
-        skill_option_pairs(v)  # unknown fields and bad values fail here, before the manifest
     if after is not None:
         if after not in known:
             raise ValueError(f"after={after!r} is not a skill of {task} ({known})")

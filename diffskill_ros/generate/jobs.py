@@ -103,7 +103,8 @@ def trajopt_config(task, job: Job):
 
 def skill_option_pairs(options) -> tuple:
     """A mapping field -> value of optimiser settings as sorted (field, value) pairs, checked
-    against ``trajopt.config.OPTIONAL_DEFAULTS`` and cast to the default's type.
+    against ``trajopt.config.OPTIONAL_DEFAULTS`` and cast to the default's type; a field at its
+    off value is dropped (it changes neither the demo nor any hash).
 
     Raises:
         ValueError: an unknown field, a value of the wrong kind, or one out of the field's range.
@@ -124,7 +125,7 @@ def skill_option_pairs(options) -> tuple:
             raise ValueError(f"optimiser option {k} wants {want}, got {v!r}")
         out.append((k, val))
     TrajOptConfig(**dict(out))  # its own range checks (action_hold >= 1, smooth_weight >= 0)
-    return tuple(out)
+    return tuple((k, v) for k, v in out if v != OPTIONAL_DEFAULTS[k])
 
 
 def _hashed_task(task, skill: str | None = None, generator: bool = True) -> dict:
@@ -162,7 +163,7 @@ def config_hash(task_name: str, profile: str, preset: str, iterations: int | Non
     """
     from diffskill_ros.config import PROFILES
     from diffskill_ros.tasks import load_task
-    from diffskill_ros.trajopt.config import OPTIONAL_DEFAULTS, hashed_settings
+    from diffskill_ros.trajopt.config import hashed_settings
     from diffskill_ros.trajopt.config import preset as make_preset
     task = load_task(task_name)
     kw = dict(options)
@@ -173,9 +174,7 @@ def config_hash(task_name: str, profile: str, preset: str, iterations: int | Non
          "trajopt": hashed_settings(cfg)}
     if skill_iterations:
         d["skill_iterations"] = {k: int(v) for k, v in sorted(dict(skill_iterations).items())}
-    per = {k: {f: x for f, x in skill_option_pairs(v) if x != OPTIONAL_DEFAULTS[f]}
-           for k, v in sorted(dict(skill_options or {}).items())}
-    per = {k: v for k, v in per.items() if v}
+    per = {k: dict(pairs) for k, v in sorted(dict(skill_options or {}).items()) if (pairs := skill_option_pairs(v))}
     if per:
         d["skill_options"] = per
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
