@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 
 import numpy as np
 import pytest
@@ -62,6 +63,10 @@ def test_diffskill_episode_outputs(tiny_models, tmp_path):
     assert doc["n"] == 1 and np.isfinite(doc["ni_mean"]) and doc["success_rate"] in (0.0, 1.0)
     assert len(ep["plan"]["skills"]) == 2 and set(ep["plan"]["skills"]) <= {"rolling_pin", "spatula"}
     assert len(ep["plan"]["sequences"]) == 4 and ep["plan"]["planning_s_per_sequence"] > 0
+    # the load its planning time was measured under, shown next to it in the per-episode table
+    load = ep["plan"]["machine_load"]
+    assert load["cpus"] == os.cpu_count() and load["load_avg_1min"] >= 0
+    assert f"({load['load_avg_1min']:.2f} / {load['cpus']}) |" in (tmp_path / "LiftSpread_diffskill.md").read_text()
     # 2 skills x (<= 2 policy steps + 1 zero step); the first step of a skill never stops on done
     assert 2 * 2 <= ep["steps"] <= 2 * 3 and all(1 <= s <= 2 for s in ep["skill_steps"])
     for f in ("LiftSpread_diffskill.json", "LiftSpread_diffskill.md", "summary.json", "table.md",

@@ -50,14 +50,21 @@ def render_tables(summary: dict[str, dict[str, Any]]) -> str:
 
 def per_config_table(rows: Sequence[dict[str, Any]]) -> str:
     """Markdown rows of one run: index, stage, plan, normalized improvement, success."""
-    out = ["| config | stage | plan | NI | success | planning s/seq |", "|---|---|---|---|---|---|"]
+    out = ["| config | stage | plan | NI | success | planning s/seq (load / CPUs) |", "|---|---|---|---|---|---|"]
     for r in rows:
         plan = r.get("plan") or {}
         per = plan.get("planning_s_per_sequence")
         out.append(f"| {r['index']} | {r['stage']} | {' -> '.join(plan.get('skills', []))} | "
                    f"{r['normalized_improvement']:.3f} | {'yes' if r['success'] else 'no'} | "
-                   f"{'-' if per is None else f'{per:.2f}'} |")
+                   f"{'-' if per is None else f'{per:.2f}'}{_load_cell(plan.get('machine_load'))} |")
     return "\n".join(out)
+
+
+def _load_cell(load: dict[str, Any] | None) -> str:
+    """' (2.05 / 2)': the 1-minute load average and CPU count a plan was timed under (evaluation.episode)."""
+    if not load or load.get("load_avg_1min") is None:
+        return ""
+    return f" ({load['load_avg_1min']:.2f} / {load.get('cpus', '?')})"
 
 
 def plan_counts(rows: Sequence[dict[str, Any]]) -> str:

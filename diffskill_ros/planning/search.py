@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
@@ -70,6 +71,20 @@ class SequenceResult:
     search_score: float | None = None
 
 
+def machine_load() -> dict:
+    """The host's 1-minute load average and CPU count, recorded next to a plan's wall times.
+
+    Planning is compute-bound, so a load above the planner's own threads means other work shared
+    the cores and the time is not a benchmark (``python -m diffskill_ros.bench planner`` is): the
+    11.7-15.7 s per sequence of session 28's evaluations came from two planners on 2 cores.
+    """
+    try:
+        load = round(os.getloadavg()[0], 2)
+    except OSError:  # no load average on this platform
+        load = None
+    return {"load_avg_1min": load, "cpus": os.cpu_count()}
+
+
 @dataclass
 class PlanResult:
     """Output of :func:`search_plans`.
@@ -83,6 +98,7 @@ class PlanResult:
         planning_time_s: total wall time, seconds.
         loss_history: (iterations + 1,) mean loss over all seeds.
         dtype: the precision the heads ran in ('float32' or 'bfloat16').
+        machine_load: :func:`machine_load` when the search ended (None: not recorded).
     """
 
     tools: tuple[int, ...]
@@ -94,6 +110,7 @@ class PlanResult:
     planning_time_s: float = 0.0
     loss_history: torch.Tensor | None = None
     dtype: str = "float32"
+    machine_load: dict | None = None
 
     @property
     def time_per_sequence_s(self) -> float:
@@ -105,7 +122,7 @@ class PlanResult:
         return {"skills": [names[k] for k in self.tools], "tool_ids": list(self.tools), "score": self.score,
                 "feasibility": [float(f) for f in self.feasibility], "predicted_reward": self.reward,
                 "planning_time_s": self.planning_time_s, "planning_s_per_sequence": self.time_per_sequence_s,
-                "dtype": self.dtype, "latents": self.latents.tolist(),
+                "dtype": self.dtype, "machine_load": self.machine_load, "latents": self.latents.tolist(),
                 "sequences": [{"skills": [names[k] for k in s.tools], "score": s.score,
                                "feasibility": [float(f) for f in s.feasibility], "predicted_reward": s.reward,
                                "planning_time_s": s.planning_time_s}
@@ -230,7 +247,7 @@ def search_plans(feasibility: FeasibilityFn, reward: RewardFn, z_obs: torch.Tens
     best = max(range(S), key=lambda s: (results[s].score, -s))
     bs = results[best]
     return PlanResult(bs.tools, bs.top_latents[0].clone(), bs.score, bs.feasibility, bs.reward, results,
-                      time.perf_counter() - t0, history, dtype)
+                      time.perf_counter() - t0, history, dtype, machine_load())
 
 
 @contextlib.contextmanager
@@ -312,7 +329,7 @@ def rerank_reencoded(models, res: PlanResult, z_obs: torch.Tensor, z_goal: torch
     best = max(range(len(seqs)), key=lambda i: (seqs[i].score, -i))
     bs = seqs[best]
     return PlanResult(bs.tools, bs.top_latents[0].clone(), bs.score, bs.feasibility, bs.reward, seqs,
-                      t_search + time.perf_counter() - t0, res.loss_history, res.dtype)
+                      t_search + time.perf_counter() - t0, res.loss_history, res.dtype, machine_load())
 
 
 @torch.no_grad()
