@@ -30,7 +30,13 @@
 # (standard|data: planner.json's latent_prior, where the planner searches; default data for
 # CutRearrange, none otherwise), PLANNER_RERANK (planner.json's rerank, `evaluate --rerank`: choose
 # among each sequence's best M seeds at the latents of their decoded subgoals; default 10 for
-# CutRearrange, docs/RESULTS.md session 23, none otherwise).
+# CutRearrange, docs/RESULTS.md session 23, none otherwise), HALF (parts stored as float16 by
+# `python -m diffskill_ros.models.export`; default "skills bc" for LiftSpread, whose 3-member
+# policies are 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s29, the default: the bundle's
+# own demos of docs/RESULTS.md sessions 25-29, i.e. spatula demos, rolling-pin demos chained after
+# them and on the board, the pin's smoothed at smooth_weight 0.3, and its training flags: a 60-epoch
+# VAE, 3 policy members, planner-mined negatives, the log planner; CONFIGS, EXTRA_DEMOS and
+# SKILL_ITERS then do not apply to LiftSpread; "generic": the steps every other task runs).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -65,6 +71,20 @@ from diffskill_ros.tasks import load_task
 task = load_task(sys.argv[1])
 make_synthetic_dataset(sys.argv[2], n_traj=40, T=10, tools=tuple(t.name for t in task.actuated_tools))
 PY
+  elif [ "$task" = "LiftSpread" ] && [ "${LIFTSPREAD_RECIPE:-s29}" = "s29" ]; then
+    # 1. the s29 bundle's demos (docs/RESULTS.md sessions 25-29): the spatula from the task's starts,
+    # the rolling pin chained after each spatula demo that reached NI 0.5 and from a sphere on the
+    # board; the pin's trajectories smoothed (trajopt smooth_weight 0.3, session 28)
+    G=(python -m diffskill_ros.generate --task LiftSpread --split train --profile cpu --preset "$PRESET"
+       --skill-iters rolling_pin=80 --skill-opt rolling_pin:smooth_weight=0.3 --workers "$WORKERS" --out "$data"
+       --no-progress "${GEN_ARGS[@]}")
+    S='spatula_sphere->flat_box'
+    "${G[@]}" --configs 40 --tools spatula
+    "${G[@]}" --configs 14 --start 40 --stages "$S" --tools spatula
+    "${G[@]}" --configs 50 --start 112 --stages "$S" --tools spatula
+    "${G[@]}" --configs 24 --stages "$S" --tools rolling_pin --after spatula --after-min-ni 0.5
+    "${G[@]}" --configs 50 --start 112 --stages "$S" --tools rolling_pin --after spatula --after-min-ni 0.5
+    "${G[@]}" --configs 40 --tools rolling_pin
   else
     # 1. demos: every single-tool skill of the task on CONFIGS training configurations
     if [ "$CONFIGS" != "0" ]; then
@@ -109,8 +129,15 @@ PY
   [ -z "${LATENT_PRIOR+x}" ] && [ "$cr" = "1" ] && latent_prior=data
   rerank=${PLANNER_RERANK-}
   [ -z "${PLANNER_RERANK+x}" ] && [ "$cr" = "1" ] && rerank=10
+  ls29=0
+  [ "$task" = "LiftSpread" ] && [ "${SYNTHETIC:-0}" != "1" ] && [ "${LIFTSPREAD_RECIPE:-s29}" = "s29" ] && ls29=1
+  [ -z "${SKILL_ARGS+x}" ] && [ "$ls29" = "1" ] && skill_args="--policy-ensemble 3 --n-mined-neg 256"
+  [ -z "${PLANNER_OBJECTIVE+x}" ] && [ "$ls29" = "1" ] && objective=log
+  half=${HALF-}
+  [ -z "${HALF+x}" ] && [ "$task" = "LiftSpread" ] && half="skills bc"
   VAE_ARGS=()
   [ -n "$vae_beta" ] && VAE_ARGS=(--vae-beta "$vae_beta")
+  [ "$ls29" = "1" ] && [ -z "${EPOCHS:-}" ] && VAE_ARGS+=(--vae-epochs 60)
   STAGE_ARGS=()
   [ -n "$by_stage" ] && read -r -a ITEMS <<< "$by_stage" && STAGE_ARGS=(--skill-by-stage "${ITEMS[@]}")
   SKILL_EXTRA=()
@@ -122,21 +149,20 @@ PY
     "${SKILL_EXTRA[@]}"
   python -m diffskill_ros.train --data "$data" --out "$run" --stage bc --threads "$THREADS" \
     --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
-  # 3. the bundled copy: weights + checkpoint.json + latent prior (+ metrics for provenance)
-  mkdir -p "models/$task"
-  rm -f "$run/planner.json" "models/$task/planner.json" "models/$task/latent_prior.json"
-  python - "$run/planner.json" "$objective" "$latent_prior" "$rerank" <<'PY'
+  # 3. the bundled copy (diffskill_ros.models.export): weights (HALF parts as float16), checkpoint.json,
+  # the latent prior, metrics for provenance, and planner.json with the settings named above
+  planner=$(python - "$objective" "$latent_prior" "$rerank" <<'PY'
 import json, sys
-path, objective, prior, rerank = sys.argv[1:]
+objective, prior, rerank = sys.argv[1:]
 settings = {k: v for k, v in (("objective", objective), ("latent_prior", prior)) if v}
 if rerank:
     settings["rerank"] = int(rerank)
-if settings:
-    open(path, "w").write(json.dumps(settings) + "\n")
+print(json.dumps(settings))
 PY
-  cp "$run"/checkpoint.json "$run"/vae.safetensors "$run"/skills.safetensors "$run"/bc.safetensors \
-     "$run"/metrics.json "$run"/latent_prior.json "models/$task/"
-  [ -f "$run/planner.json" ] && cp "$run/planner.json" "models/$task/"
+)
+  HALF_ARGS=()
+  [ -n "$half" ] && read -r -a ITEMS <<< "$half" && HALF_ARGS=(--half "${ITEMS[@]}")
+  python -m diffskill_ros.models.export --run "$run" --out "models/$task" --planner "$planner" "${HALF_ARGS[@]}"
   du -sh "models/$task"
   # 4. evaluation on the fixed test split with the bundled models
   python -m diffskill_ros.evaluate --task "$task" --method diffskill --configs "$EVAL_CONFIGS" \

@@ -106,3 +106,44 @@ def test_checkpoint_errors(models, tmp_path):
         load_skill_models(tmp_path)
     with pytest.raises(CheckpointError, match="not found"):
         load_skill_models(tmp_path / "nope")
+
+
+def test_export_bundle_halves_skills_and_bc_and_loads_back(models, tmp_path):
+    """A 3-member LiftSpread bundle is ~14 MB in float32; the exporter stores the skills and BC
+    parts as float16 (the budget is 10 MB) and the loader casts them back."""
+    from diffskill_ros.models.export import export_bundle, main as export_main
+    run, out = tmp_path / "run", tmp_path / "bundle"
+    save_checkpoint(run, models, ["vae", "skills", "bc"], "d" * 64)
+    (run / "planner.json").write_text('{"objective": "log"}\n')
+    out.mkdir()
+    (out / "README.md").write_text("kept")
+    (out / "planner.json").write_text('{"rerank": 10}\n')
+    rep = export_bundle(run, out, half=("skills", "bc"))
+    for part in ("skills", "bc"):
+        full = (run / f"{part}.safetensors").stat().st_size
+        assert rep.bytes_by_part[part] < 0.55 * full, (part, rep.bytes_by_part[part], full)
+    assert rep.bytes_by_part["vae"] == (run / "vae.safetensors").stat().st_size  # copied as it is
+    assert (out / "README.md").read_text() == "kept"
+    assert json.loads((out / "planner.json").read_text()) == {"objective": "log"}  # the run's, replacing the old
+    info = json.loads((out / "checkpoint.json").read_text())
+    assert info["extra"]["float16_parts"] == ["skills", "bc"]
+    back = load_skill_models(out, parts=("vae", "skills", "bc"))  # SHA-256 of the new files checked
+    assert all(p.dtype == torch.float32 for p in back.parameters())
+    assert 0 < max(rep.max_abs_diff.values()) < 1e-2, rep.max_abs_diff
+    assert rep.max_abs_diff.keys() == {"action", "done", "feasibility", "reward", "bc_action"}
+    # float32 export: the files are byte copies and the outputs identical
+    same = export_bundle(run, tmp_path / "same", planner={})
+    assert max(same.max_abs_diff.values()) == 0 and not (tmp_path / "same" / "planner.json").exists()
+    # bad input: clear errors, nothing written
+    with pytest.raises(ValueError, match="VAE stays float32"):
+        export_bundle(run, tmp_path / "x", half=("vae",))
+    with pytest.raises(ValueError, match="unknown planner settings"):
+        export_bundle(run, tmp_path / "x", planner={"lr": 3})
+    with pytest.raises(ValueError, match="objective"):
+        export_bundle(run, tmp_path / "x", planner={"objective": "best"})
+    assert not (tmp_path / "x").exists()
+    assert export_main(["--run", str(tmp_path / "none"), "--out", str(tmp_path / "x")]) == 2
+    assert export_main(["--run", str(run), "--out", str(tmp_path / "x"), "--planner", "[1]"]) == 2
+    with pytest.raises(SystemExit) as e:
+        export_main(["--help"])
+    assert e.value.code == 0
