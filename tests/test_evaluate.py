@@ -172,6 +172,8 @@ def test_the_models_planner_json_sets_the_auto_objective(tiny_models, tmp_path):
     explicit = dataclasses.replace(tiny_config(models, tmp_path), planner=dataclasses.replace(auto, objective="product"))
     assert explicit.planner.objective == "product" and explicit.fingerprint() == plain.fingerprint()
     assert config_from_args(build_parser().parse_args(["--models", str(models)])).planner.objective == "log"
+    # an EvalConfig built without planner settings (the README's demo builds one) follows them too
+    assert EvalConfig(task="LiftSpread", models=str(models), out=str(tmp_path)).planner.objective == "log"
 
 
 def test_plan_counts_groups_plans_by_stage():

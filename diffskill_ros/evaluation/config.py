@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig
+from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig, bundle_auto
 
 #: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).
 _PLANNER_DEFAULTS_BEFORE_THEY_EXISTED = {"objective": "product", "rerank": 0, "last_subgoal": "decoded",
@@ -53,7 +53,8 @@ class EvalConfig:
         out: output directory (tables, figures, videos).
         through_ros: run each episode through sim_node + planner_node + policy_node in lockstep.
         planner: planner settings (horizon 0 = the task's num_stages; 'auto' settings are resolved
-            against the models' run directory at construction).
+            against the models' run directory at construction). Default: the reference's, except
+            the settings a bundle may name ('auto': its ``planner.json``, as planner_node runs).
         executor: skill execution settings.
         threads: torch CPU threads (planning results depend on it; both paths use the same).
         metric_seed: seed of the metric's fixed 500-particle subsamples.
@@ -85,7 +86,7 @@ class EvalConfig:
     models: str | None = None
     out: str = "out/eval"
     through_ros: bool = False
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    planner: PlannerConfig = field(default_factory=bundle_auto)
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     threads: int = 1
     metric_seed: int = 0
