@@ -61,7 +61,8 @@ def per_config_table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def _load_cell(load: dict[str, Any] | None) -> str:
-    """' (2.05 / 2)': the 1-minute load average and CPU count a plan was timed under (evaluation.episode)."""
+    """' (2.05 / 2)': the 1-minute load average and CPU count a plan was timed under
+    (:func:`diffskill_ros.planning.search.machine_load`); '' for plans recorded before it existed."""
     if not load or load.get("load_avg_1min") is None:
         return ""
     return f" ({load['load_avg_1min']:.2f} / {load.get('cpus', '?')})"

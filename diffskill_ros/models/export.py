@@ -92,7 +92,9 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, half: 
         half: parts (of :data:`HALVABLE`) to store as float16.
         planner: the planner settings the bundle was validated with, written to ``planner.json``
             (keys of :data:`~diffskill_ros.planning.config.BUNDLE_SETTINGS`); None: the run's own
-            ``planner.json`` if it has one. An empty dict writes none.
+            ``planner.json`` if it has one. Without settings (an empty dict, or None and a run
+            without the file) no ``planner.json`` is written and an older bundle's is removed,
+            so the bundle never keeps settings it was not validated with.
 
     Returns:
         :class:`ExportReport`.
