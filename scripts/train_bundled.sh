@@ -35,8 +35,8 @@
 # policies are 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s29, the default: the bundle's
 # own demos of docs/RESULTS.md sessions 25-29, i.e. spatula demos, rolling-pin demos chained after
 # them and on the board, the pin's smoothed at smooth_weight 0.3, and its training flags: a 60-epoch
-# VAE, 3 policy members, planner-mined negatives, the log planner; CONFIGS, EXTRA_DEMOS and
-# SKILL_ITERS then do not apply to LiftSpread; "generic": the steps every other task runs).
+# VAE, 3 policy members, planner-mined negatives, the log planner; CONFIGS and EXTRA_DEMOS
+# then do not apply to LiftSpread; "generic": the steps every other task runs).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
