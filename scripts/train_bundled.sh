@@ -34,7 +34,8 @@
 # `python -m diffskill_ros.models.export`; default "skills bc" for LiftSpread, whose 3-member
 # policies are 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s29, the default: the bundle's
 # own demos of docs/RESULTS.md sessions 25-29, i.e. spatula demos, rolling-pin demos chained after
-# them and on the board, the pin's smoothed at smooth_weight 0.3, and its training flags: a 60-epoch
+# them and on the board, the pin's at 80 iterations (SKILL_ITERS overrides) and smoothed at
+# smooth_weight 0.3, and its training flags: a 60-epoch
 # VAE, 3 policy members, planner-mined negatives, the log planner; CONFIGS and EXTRA_DEMOS
 # then do not apply to LiftSpread; "generic": the steps every other task runs).
 #
@@ -75,8 +76,10 @@ PY
     # 1. the s29 bundle's demos (docs/RESULTS.md sessions 25-29): the spatula from the task's starts,
     # the rolling pin chained after each spatula demo that reached NI 0.5 and from a sphere on the
     # board; the pin's trajectories smoothed (trajopt smooth_weight 0.3, session 28)
+    # (GEN_ARGS repeats --skill-iters when SKILL_ITERS is set: the same values, so either one holds)
+    read -r -a LS_ITERS <<< "${SKILL_ITERS:-rolling_pin=80}"
     G=(python -m diffskill_ros.generate --task LiftSpread --split train --profile cpu --preset "$PRESET"
-       --skill-iters rolling_pin=80 --skill-opt rolling_pin:smooth_weight=0.3 --workers "$WORKERS" --out "$data"
+       --skill-iters "${LS_ITERS[@]}" --skill-opt rolling_pin:smooth_weight=0.3 --workers "$WORKERS" --out "$data"
        --no-progress "${GEN_ARGS[@]}")
     S='spatula_sphere->flat_box'
     "${G[@]}" --configs 40 --tools spatula
