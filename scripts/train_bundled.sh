@@ -32,7 +32,7 @@
 # among each sequence's best M seeds at the latents of their decoded subgoals; default 10 for
 # CutRearrange, docs/RESULTS.md session 23, none otherwise), HALF (parts stored as float16 by
 # `python -m diffskill_ros.models.export`; default "skills bc" for LiftSpread, whose run with 3-member
-# policies are 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s29, the default: the bundle's
+# policies is 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s29, the default: the bundle's
 # own demos of docs/RESULTS.md sessions 25-29, i.e. spatula demos, rolling-pin demos chained after
 # them and on the board, the pin's at 80 iterations (SKILL_ITERS overrides) and smoothed at
 # smooth_weight 0.3, and its training flags: a 60-epoch
