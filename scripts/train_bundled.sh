@@ -35,9 +35,9 @@
 # policies is 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s29, the default: the bundle's
 # own demos of docs/RESULTS.md sessions 25-29, i.e. spatula demos, rolling-pin demos chained after
 # them and on the board, the pin's at 80 iterations (SKILL_ITERS overrides) and smoothed at
-# smooth_weight 0.3, and its training flags: a 60-epoch
-# VAE, 3 policy members, planner-mined negatives, the log planner; CONFIGS and EXTRA_DEMOS
-# then do not apply to LiftSpread; "generic": the steps every other task runs).
+# smooth_weight 0.3, and its training flags: a 60-epoch VAE, 3 policy members, planner-mined
+# negatives, the log planner; CONFIGS and EXTRA_DEMOS then do not apply to LiftSpread; "generic":
+# the steps every other task runs).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -63,6 +63,9 @@ EPOCH_ARGS=()
 for task in "${TASKS[@]}"; do
   data="data/${task}_cpu"
   run="runs/${task}_bundled"
+  # LiftSpread's own recipe (LIFTSPREAD_RECIPE=s29): its demos (step 1) and training flags (step 2)
+  ls29=0
+  [ "$task" = "LiftSpread" ] && [ "${SYNTHETIC:-0}" != "1" ] && [ "${LIFTSPREAD_RECIPE:-s29}" = "s29" ] && ls29=1
   if [ "${SYNTHETIC:-0}" = "1" ]; then
     data="data/${task}_synthetic"
     python - "$task" "$data" <<'PY'
@@ -72,7 +75,7 @@ from diffskill_ros.tasks import load_task
 task = load_task(sys.argv[1])
 make_synthetic_dataset(sys.argv[2], n_traj=40, T=10, tools=tuple(t.name for t in task.actuated_tools))
 PY
-  elif [ "$task" = "LiftSpread" ] && [ "${LIFTSPREAD_RECIPE:-s29}" = "s29" ]; then
+  elif [ "$ls29" = "1" ]; then
     # 1. the s29 bundle's demos (docs/RESULTS.md sessions 25-29): the spatula from the task's starts,
     # the rolling pin chained after each spatula demo that reached NI 0.5 and from a sphere on the
     # board; the pin's trajectories smoothed (trajopt smooth_weight 0.3, session 28)
@@ -132,8 +135,6 @@ PY
   [ -z "${LATENT_PRIOR+x}" ] && [ "$cr" = "1" ] && latent_prior=data
   rerank=${PLANNER_RERANK-}
   [ -z "${PLANNER_RERANK+x}" ] && [ "$cr" = "1" ] && rerank=10
-  ls29=0
-  [ "$task" = "LiftSpread" ] && [ "${SYNTHETIC:-0}" != "1" ] && [ "${LIFTSPREAD_RECIPE:-s29}" = "s29" ] && ls29=1
   [ -z "${SKILL_ARGS+x}" ] && [ "$ls29" = "1" ] && skill_args="--policy-ensemble 3 --n-mined-neg 256"
   [ -z "${PLANNER_OBJECTIVE+x}" ] && [ "$ls29" = "1" ] && objective=log
   half=${HALF-}

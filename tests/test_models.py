@@ -137,10 +137,15 @@ def test_export_bundle_halves_skills_and_bc_and_loads_back(models, tmp_path):
     # bad input: clear errors, nothing written
     with pytest.raises(ValueError, match="VAE stays float32"):
         export_bundle(run, tmp_path / "x", half=("vae",))
-    with pytest.raises(ValueError, match="unknown planner settings"):
+    with pytest.raises(ValueError, match="keys among"):
         export_bundle(run, tmp_path / "x", planner={"lr": 3})
-    with pytest.raises(ValueError, match="objective"):
+    with pytest.raises(ValueError, match="objective must be one of"):
         export_bundle(run, tmp_path / "x", planner={"objective": "best"})
+    with pytest.raises(ValueError, match="objective must be one of"):  # 'auto' is no bundle setting
+        export_bundle(run, tmp_path / "x", planner={"objective": "auto"})
+    (run / "planner.json").write_text('{"rerank": -1}')
+    with pytest.raises(ValueError, match="planner.json: rerank must be"):
+        export_bundle(run, tmp_path / "x")
     assert not (tmp_path / "x").exists()
     assert export_main(["--run", str(tmp_path / "none"), "--out", str(tmp_path / "x")]) == 2
     assert export_main(["--run", str(run), "--out", str(tmp_path / "x"), "--planner", "[1]"]) == 2

@@ -32,7 +32,7 @@ from safetensors.torch import load_file, save_file
 from diffskill_ros.data.trajectory import atomic_write_bytes, file_sha256
 from diffskill_ros.models.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_JSON, CheckpointError, load_skill_models,
                                              part_file, read_checkpoint_info)
-from diffskill_ros.planning.config import BUNDLE_SETTINGS, PlannerConfig
+from diffskill_ros.planning.config import PLANNER_JSON, check_bundle_settings
 
 #: parts that may be stored as float16 (the VAE stays float32: module docstring).
 HALVABLE = ("skills", "bc")
@@ -91,7 +91,7 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, half: 
         out_dir: bundle directory.
         half: parts (of :data:`HALVABLE`) to store as float16.
         planner: the planner settings the bundle was validated with, written to ``planner.json``
-            (keys of :data:`~diffskill_ros.planning.config.BUNDLE_SETTINGS`); None: the run's own
+            (:func:`~diffskill_ros.planning.config.check_bundle_settings`); None: the run's own
             ``planner.json`` if it has one. Without settings (an empty dict, or None and a run
             without the file) no ``planner.json`` is written and an older bundle's is removed,
             so the bundle never keeps settings it was not validated with.
@@ -109,13 +109,15 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, half: 
     if bad:
         raise ValueError(f"cannot store {bad} as float16: only {list(HALVABLE)} (the VAE stays float32, "
                          f"its latent prior is tied to its exact weights)")
-    if planner is None and (run / "planner.json").exists():
-        planner = json.loads((run / "planner.json").read_text())
-    if planner:
-        unknown = sorted(set(planner) - set(BUNDLE_SETTINGS))
-        if unknown:
-            raise ValueError(f"unknown planner settings {unknown}; a bundle may name {sorted(BUNDLE_SETTINGS)}")
-        PlannerConfig(**planner)  # validates the values
+    where = "--planner"
+    if planner is None and (run / PLANNER_JSON).exists():
+        where = str(run / PLANNER_JSON)
+        try:
+            planner = json.loads((run / PLANNER_JSON).read_text())
+        except ValueError as exc:
+            raise ValueError(f"{where}: not valid JSON ({exc})") from exc
+    if planner is not None:
+        check_bundle_settings(planner, where)  # the rule resolve_for_run applies when it is loaded
     doc = read_checkpoint_info(run)
     parts = tuple(p for p in ("vae", "skills", "bc") if p in doc.get("weights", {}))
     missing = [p for p in half if p not in parts]
@@ -147,9 +149,9 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, half: 
             (out / name).unlink()
     if planner:
         text = (json.dumps(planner) + "\n").encode()
-        atomic_write_bytes(out / "planner.json", lambda f: f.write(text))
-    elif (out / "planner.json").exists():
-        (out / "planner.json").unlink()
+        atomic_write_bytes(out / PLANNER_JSON, lambda f: f.write(text))
+    elif (out / PLANNER_JSON).exists():
+        (out / PLANNER_JSON).unlink()
     new_doc = {**doc, "weights": weights, "extra": {**doc.get("extra", {}), "exported_from": str(run),
                                                     "float16_parts": list(half)}}
     text = json.dumps(new_doc, indent=1, sort_keys=True).encode()
@@ -180,9 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
-        planner = None if a.planner is None else json.loads(a.planner)
-        if planner is not None and not isinstance(planner, dict):
-            raise ValueError(f"--planner must be a JSON object, got {a.planner!r}")
+        planner = None if a.planner is None else json.loads(a.planner)  # checked by export_bundle
         rep = export_bundle(a.run, a.out, a.half, planner)
     except (ValueError, CheckpointError, OSError) as exc:
         print(f"export: {exc}", file=sys.stderr)

@@ -30,6 +30,24 @@ def _valid_bundle_value(key: str, value) -> bool:
     return value in BUNDLE_SETTINGS[key]
 
 
+def check_bundle_settings(settings, where: str) -> dict:
+    """``settings`` if it is what ``planner.json`` may hold: a JSON object with keys among
+    :data:`BUNDLE_SETTINGS` and valid values ('auto' is not one: a bundle names concrete ones).
+
+    Raises:
+        ValueError: naming ``where`` (the file, or the option the settings came from).
+    """
+    if not isinstance(settings, dict) or set(settings) - set(BUNDLE_SETTINGS):
+        raise ValueError(f"{where}: must be a JSON object with keys among {tuple(BUNDLE_SETTINGS)}, "
+                         f"got {settings!r}")
+    for k, v in settings.items():
+        if not _valid_bundle_value(k, v):
+            allowed = BUNDLE_SETTINGS[k]
+            raise ValueError(f"{where}: {k} must be {allowed if isinstance(allowed, str) else f'one of {allowed}'}, "
+                             f"got {v!r}")
+    return settings
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """Latent subgoal planning: exhaustive tool-sequence search + Adam over subgoal latents.
@@ -144,14 +162,7 @@ def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerCo
             bundled = json.loads(path.read_text())
         except ValueError as exc:
             raise ValueError(f"{path}: not valid JSON ({exc})") from exc
-        if not isinstance(bundled, dict) or set(bundled) - set(BUNDLE_SETTINGS):
-            raise ValueError(f"{path}: must be a JSON object with keys among {tuple(BUNDLE_SETTINGS)}, "
-                             f"got {bundled!r}")
-        for k, v in bundled.items():
-            if not _valid_bundle_value(k, v):
-                allowed = BUNDLE_SETTINGS[k]
-                raise ValueError(f"{path}: {k} must be {allowed if isinstance(allowed, str) else f'one of {allowed}'}, "
-                                 f"got {v!r}")
+        check_bundle_settings(bundled, str(path))
     return dataclasses.replace(cfg, **{k: bundled.get(k, _REFERENCE[k]) for k in auto})
 
 
