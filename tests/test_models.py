@@ -72,6 +72,11 @@ def test_checkpoint_round_trip(models, tmp_path):
     torch.testing.assert_close(back.feasibility_prob(0, z, z), models.feasibility_prob(0, z, z), rtol=0, atol=0)
     with pytest.raises(CheckpointError, match="bc"):
         load_skill_models(tmp_path, parts=("vae", "skills", "bc"))
+    # The same weights give the same bytes (and SHA-256) every time.
+    first = json.loads((tmp_path / "checkpoint.json").read_text())["weights"]
+    for _ in range(6):
+        save_checkpoint(tmp_path, models, ["vae", "skills"], "a" * 64)
+        assert json.loads((tmp_path / "checkpoint.json").read_text())["weights"] == first
     # A later stage keeps the earlier parts listed.
     save_checkpoint(tmp_path, models, ["bc"], "a" * 64)
     load_skill_models(tmp_path, parts=("vae", "skills", "bc"))
@@ -131,6 +136,11 @@ def test_export_bundle_halves_skills_and_bc_and_loads_back(models, tmp_path):
     assert all(p.dtype == torch.float32 for p in back.parameters())
     assert 0 < max(rep.max_abs_diff.values()) < 1e-2, rep.max_abs_diff
     assert rep.max_abs_diff.keys() == {"action", "done", "feasibility", "reward", "bc_action"}
+    # reproducible: exporting again gives the same bytes (safetensors writes a metadata map in hash order)
+    again = tmp_path / "again"
+    for _ in range(6):
+        export_bundle(run, again, half=("skills", "bc"))
+        assert json.loads((again / "checkpoint.json").read_text())["weights"] == info["weights"]
     # float32 export: the files are byte copies and the outputs identical
     same = export_bundle(run, tmp_path / "same", planner={})
     assert max(same.max_abs_diff.values()) == 0 and not (tmp_path / "same" / "planner.json").exists()

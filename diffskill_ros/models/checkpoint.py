@@ -47,6 +47,21 @@ def part_file(part: str) -> str:
     return f"{part}.safetensors"
 
 
+def write_part_file(state: Mapping[str, torch.Tensor], path: str | os.PathLike, part: str, **meta: str) -> str:
+    """Write one part's tensors to ``path`` atomically, readable by all; return its SHA-256.
+
+    The same tensors and metadata give the same bytes: safetensors writes a metadata map in hash
+    order, so the metadata (format, part, ``meta``) goes in as one key holding sorted JSON.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    info = json.dumps({"format": CHECKPOINT_FORMAT, "part": part, **meta}, sort_keys=True)
+    save_file(dict(state), str(tmp), metadata={"diffskill_ros": info})
+    os.chmod(tmp, 0o644)  # safetensors writes 0600; bundles are shared (git, other users)
+    os.replace(tmp, path)
+    return file_sha256(path)
+
+
 def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iterable[str], manifest_digest: str,
                     extra: Mapping[str, Any] | None = None) -> Path:
     """Write the given parts' weights and (re)write ``checkpoint.json`` atomically.
@@ -79,11 +94,7 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
         if part not in PARTS:
             raise ValueError(f"unknown part {part!r}; parts: {list(PARTS)}")
         state = {k: v.detach().cpu().contiguous() for k, v in models.part_state(part).items()}
-        tmp = d / f".{part_file(part)}.tmp"
-        save_file(state, str(tmp), metadata={"format": CHECKPOINT_FORMAT, "part": part})
-        os.chmod(tmp, 0o644)  # safetensors writes 0600; bundles are shared (git, other users)
-        os.replace(tmp, d / part_file(part))
-        weights[part] = file_sha256(d / part_file(part))
+        weights[part] = write_part_file(state, d / part_file(part), part)
     doc = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": to_dict(models.config),
            "normalization": models.normalization.to_dict(), "dataset_manifest_sha256": manifest_digest,
            "weights": weights, "extra": dict(extra or {})}

@@ -27,11 +27,11 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from diffskill_ros.data.trajectory import atomic_write_bytes, file_sha256
-from diffskill_ros.models.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_JSON, CheckpointError, load_skill_models,
-                                             part_file, read_checkpoint_info)
+from diffskill_ros.models.checkpoint import (CHECKPOINT_JSON, CheckpointError, load_skill_models, part_file,
+                                             read_checkpoint_info, write_part_file)
 from diffskill_ros.planning.config import PLANNER_JSON, check_bundle_settings
 
 #: parts that may be stored as float16 (the VAE stays float32: module docstring).
@@ -129,15 +129,16 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, half: 
     weights, sizes = {}, {}
     for part in parts:
         src, dst = run / part_file(part), out / part_file(part)
-        tmp = out / f".{part_file(part)}.tmp"
         if part in half:
             tensors = {k: (v.half() if v.is_floating_point() else v) for k, v in load_file(str(src)).items()}
-            save_file(tensors, str(tmp), metadata={"format": CHECKPOINT_FORMAT, "part": part, "dtype": "float16"})
+            weights[part] = write_part_file(tensors, dst, part, dtype="float16")
         else:
+            tmp = out / f".{part_file(part)}.tmp"
             shutil.copyfile(src, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, dst)
-        weights[part], sizes[part] = file_sha256(dst), dst.stat().st_size
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, dst)
+            weights[part] = file_sha256(dst)
+        sizes[part] = dst.stat().st_size
     for p in ("vae", "skills", "bc"):  # a part the run lacks must not linger from an older bundle
         if p not in parts and (out / part_file(p)).exists():
             (out / part_file(p)).unlink()
