@@ -72,17 +72,26 @@ def run_split(run_dir: Path, metas: dict[str, Any]) -> dict[str, str] | None:
 
 def demo_start(env, data_dir: Path, name: str, tr) -> Any:
     """The configuration the demo ``tr`` (file ``name``) started from; a chain demo's
-    (``<split>_<index>_<skill>-after-<earlier>.npz``) is rebuilt by replaying the earlier demo."""
-    from diffskill_ros.generate.jobs import AFTER_SEP, Job, chain_configuration
+    (``<split>_<index>_<skill>-after-<earlier>.npz``) is rebuilt by replaying the earlier demo, a
+    policy chain's (``...-after-<earlier>-policy-<id>.npz``) by planning and executing again with
+    the models it names (``extra['after_policy']``, which must still be those models)."""
+    from diffskill_ros.generate.jobs import Job, chain_configuration
+    from diffskill_ros.generate.policy_chain import policy_chain_configuration, split_chain_name
     from diffskill_ros.tasks.generators import make_configuration
 
     m = tr.meta
     conf = make_configuration(env.task, m.split, m.config_index, m.seed, m.sim_profile)
-    stem = Path(name).stem
-    if AFTER_SEP in stem:
+    _, after, pid = split_chain_name(Path(name).stem.split("_", 2)[2])
+    if after is not None:
         job = Job(m.task, m.split, m.config_index, m.seed, m.skill, m.sim_profile, str(m.extra.get("preset")),
-                  None, str(data_dir), after=stem.split(AFTER_SEP, 1)[1])
-        conf, _ = chain_configuration(env, job, conf)
+                  None, str(data_dir), after=after)
+        if pid is None:
+            conf, _ = chain_configuration(env, job, conf)
+        else:
+            from dataclasses import replace
+            job = replace(job, after_policy=str(m.extra["after_policy"]), after_policy_id=pid,
+                          after_plan=tuple(m.extra.get("after_plan", (1000, 500))))
+            conf, _ = policy_chain_configuration(env, job, conf)
     return conf
 
 

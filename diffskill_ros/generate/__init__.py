@@ -43,20 +43,22 @@ def plan_jobs(task: str, configs: int, skills: Sequence[str], out: str, profile:
               torch_threads: int | None = 1, progress: bool = False, horizon: int | None = None,
               skill_iterations: Mapping[str, int] | None = None,
               indices: Sequence[int] | None = None, after: str | None = None,
-              skill_options: Mapping[str, Mapping[str, float]] | None = None) -> list[Job]:
+              skill_options: Mapping[str, Mapping[str, float]] | None = None,
+              after_policy: str | None = None, after_policy_id: str | None = None,
+              after_plan: tuple[int, int] = (1000, 500)) -> list[Job]:
     """All jobs of a dataset, configuration-major (config 0 every skill, then config 1, ...).
 
     ``skill_iterations`` (skill -> Adam iterations) overrides ``iterations`` for those skills;
     ``skill_options`` (skill -> {field: value}) sets those skills' ``Job.options``.
     ``indices`` (the configurations, e.g. from ``tasks.generators.indices_with_stages``) replaces
     ``start .. start + configs - 1``. ``after``: every job is a chain job starting after that
-    skill's demo (``Job.after``).
+    skill's demo (``Job.after``), or after its policy with ``after_policy`` (``Job.after_policy``).
     """
     per = dict(skill_iterations or {})
     opts = {k: skill_option_pairs(v) for k, v in dict(skill_options or {}).items()}
     idx = list(range(start, start + configs)) if indices is None else [int(i) for i in indices]
     return [Job(task, split, i, seed, s, profile, preset, per.get(s, iterations), str(out), torch_threads, progress,
-                horizon, after, opts.get(s, ()))
+                horizon, after, opts.get(s, ()), after_policy, after_policy_id, tuple(after_plan))
             for i in idx for s in skills]
 
 
@@ -131,7 +133,8 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
              torch_threads: int | None = 1, skill_iterations: Mapping[str, int] | None = None,
              reuse: Sequence[str | os.PathLike] = (), stages: Sequence[str] | None = None,
              after: str | None = None, after_min_ni: float | None = None,
-             skill_options: Mapping[str, Mapping[str, float]] | None = None) -> dict:
+             skill_options: Mapping[str, Mapping[str, float]] | None = None,
+             after_policy: str | os.PathLike | None = None, after_plan: tuple[int, int] = (1000, 500)) -> dict:
     """Generate (or resume) a demonstration dataset.
 
     Args:
@@ -166,6 +169,12 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
             normalized improvement below this (a failed first skill leaves the dough where no plan
             that succeeds goes on from; LiftSpread session 25: after a spatula demo below 0.5 the
             pin's demos reached -1.0 to 0.07). ``configs`` still counts them.
+        after_policy: with ``after``: policy chains (DAgger-style). Each starts where a models
+            directory's own plan leaves the dough after its first skill, ``after``'s policy toward
+            its planned subgoal, as ``evaluate --method diffskill`` runs it
+            (:mod:`diffskill_ros.generate.policy_chain`; files
+            ``<split>_<index>_<skill>-after-<after>-policy-<id>.npz``). No earlier demo is needed.
+        after_plan: with ``after_policy``: (seeds, iterations) of that plan's search.
         skill_options: skill -> {optimiser field: value} for those skills, among
             ``trajopt.config.OPTIONAL_DEFAULTS`` (e.g. {'rolling_pin': {'action_hold': 5}});
             part of the dataset's config hash when non-empty, and of those skills' demo hashes.
@@ -193,6 +202,19 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
         if after in skills:
             raise ValueError(f"after={after!r} is also one of the skills to demonstrate; a chain's second "
                              f"skill must be another one (e.g. --tools {[k for k in known if k != after][0]})")
+    pid = None
+    if after_policy is not None:
+        if after is None:
+            raise ValueError("after_policy needs after (the skill whose policy runs first)")
+        if after_min_ni is not None:
+            raise ValueError("after_min_ni filters demo chains by their earlier demo; a policy chain has none")
+        if len(after_plan) != 2 or min(int(v) for v in after_plan) < 1:
+            raise ValueError(f"after_plan must be (seeds >= 1, iterations >= 1), got {after_plan}")
+        from diffskill_ros.generate.policy_chain import policy_id
+        after_policy = str(after_policy)
+        pid = policy_id(after_policy, *after_plan)  # raises on a run without trained skills
+        log(f"after: chain starts from {after_policy}'s plans (models {pid}, {after_plan[0]} seeds x "
+            f"{after_plan[1]} iterations)")
     # Before the manifest: a bad --stages leaves no directory behind.
     indices = None
     if stages:
@@ -213,8 +235,9 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     jobs_all = plan_jobs(task, configs, skills, out, profile, preset, iterations, split, seed, start,
                          torch_threads=torch_threads, progress=progress and in_process, horizon=horizon,
                          skill_iterations=skill_iterations, indices=indices, after=after,
-                         skill_options=skill_options)
-    if after is not None:
+                         skill_options=skill_options, after_policy=after_policy, after_policy_id=pid,
+                         after_plan=tuple(int(v) for v in after_plan))
+    if after is not None and after_policy is None:
         missing = sorted({j.after_filename for j in jobs_all if not manifest.is_finished(out, j.after_filename)})
         if missing:
             raise FileNotFoundError(f"{out}: {len(missing)} {after} demo(s) that chain jobs start after are missing "

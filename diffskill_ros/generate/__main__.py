@@ -51,6 +51,13 @@ def _gen_parser() -> argparse.ArgumentParser:
     p.add_argument("--after-min-ni", type=float, default=None, metavar="X",
                    help="with --after: skip configurations whose earlier demo reached a normalized improvement "
                         "below X (a failed first skill; default: keep all)")
+    p.add_argument("--after-policy", default=None, metavar="MODELS",
+                   help="with --after: policy chains (DAgger-style) instead of demo chains: start each where "
+                        "MODELS' own plan leaves the dough after its first skill, SKILL's policy toward its planned "
+                        "subgoal, as evaluate --method diffskill runs it (no earlier demo needed); files "
+                        "<split>_<index>_<skill>-after-SKILL-policy-<models id>.npz")
+    p.add_argument("--after-plan", type=int, nargs=2, default=(1000, 500), metavar=("SEEDS", "ITERS"),
+                   help="with --after-policy: the plan's seeds and Adam iterations (default 1000 500, as evaluate)")
     p.add_argument("--seed", type=int, default=0, help="configuration seed")
     p.add_argument("--ray-address", default=None, metavar="ADDR",
                    help="run the jobs on this Ray cluster (e.g. 127.0.0.1:6379) instead of the local pool")
@@ -82,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     a = _gen_parser().parse_args(argv)
     from diffskill_ros.generate import generate
+    from diffskill_ros.models.checkpoint import CheckpointError
     from diffskill_ros.tasks import TASK_NAMES, load_task
     if a.task not in TASK_NAMES:
         print(f"unknown task {a.task!r}; tasks: {', '.join(TASK_NAMES)}", file=sys.stderr)
@@ -116,8 +124,9 @@ def main(argv: list[str] | None = None) -> int:
                            ray_address=a.ray_address, progress=not a.no_progress,
                            horizon=a.horizon, skill_iterations=skill_iters or None, reuse=a.reuse,
                            stages=a.stages, after=a.after,
-                           after_min_ni=a.after_min_ni, skill_options=skill_opts or None)
-    except (ValueError, FileNotFoundError) as e:
+                           after_min_ni=a.after_min_ni, skill_options=skill_opts or None,
+                           after_policy=a.after_policy, after_plan=tuple(a.after_plan))
+    except (ValueError, FileNotFoundError, CheckpointError) as e:
         print(str(e), file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -55,6 +55,12 @@ class Job:
             (:func:`chain_configuration`); None = from the configuration's own start.
         options: (field, value) pairs of this skill's optimiser settings among
             ``trajopt.config.OPTIONAL_DEFAULTS`` (e.g. (('action_hold', 5),)), sorted by field.
+        after_policy: with ``after``: a models directory whose plan's first skill (``after``'s
+            policy toward its planned subgoal) makes the chain start instead of ``after``'s demo
+            (:mod:`diffskill_ros.generate.policy_chain`); None = a demo chain.
+        after_policy_id: :func:`~diffskill_ros.generate.policy_chain.policy_id` of ``after_policy``
+            and ``after_plan`` when the job was planned (in the file name).
+        after_plan: (seeds, iterations) of that plan's search.
     """
 
     task: str
@@ -71,24 +77,34 @@ class Job:
     horizon: int | None = None
     after: str | None = None
     options: tuple = ()
+    after_policy: str | None = None
+    after_policy_id: str | None = None
+    after_plan: tuple = (1000, 500)
 
     @property
     def filename(self) -> str:
         """The trajectory file name (``data.trajectory.trajectory_filename``; a chain job's skill
-        part is ``<skill>-after-<after>``)."""
+        part is ``<skill>-after-<after>``, a policy chain's ``<skill>-after-<after>-policy-<id>``)."""
         from diffskill_ros.data.trajectory import trajectory_filename
+        from diffskill_ros.generate.policy_chain import POLICY_TAG
         name = self.skill if self.after is None else f"{self.skill}{AFTER_SEP}{self.after}"
+        if self.after_policy is not None:
+            name += f"{POLICY_TAG}{self.after_policy_id}"
         return trajectory_filename(self.split, self.index, name)
 
     @property
     def after_filename(self) -> str | None:
-        """The file of the demo a chain job starts after (None for a plain job)."""
+        """The file of the demo a chain job starts after (None for a plain job or a policy chain)."""
         from diffskill_ros.data.trajectory import trajectory_filename
-        return None if self.after is None else trajectory_filename(self.split, self.index, self.after)
+        if self.after is None or self.after_policy is not None:
+            return None
+        return trajectory_filename(self.split, self.index, self.after)
 
     def optimizer_seed(self) -> int:
         """Deterministic per-job seed of the optimiser's subsample draws."""
         key = f"{self.task}/{self.split}/{self.index}/{self.skill}" + ("" if self.after is None else f"/after/{self.after}")
+        if self.after_policy is not None:
+            key += f"/policy/{self.after_policy_id}"
         return int(zlib.crc32(key.encode()) ^ (self.seed * 7919)) & 0x7FFFFFFF
 
 
@@ -199,7 +215,7 @@ def demo_inputs_hash(job: Job, conf=None) -> str:
 
     A chain job (``job.after``) counts its configuration as the base configuration plus the
     ``demo_inputs_hash`` of the demo it starts after in ``job.out`` (which fixes the chain start, up
-    to the host CPU's code generation).
+    to the host CPU's code generation); a policy chain plus its ``after_policy_id``.
 
     Args:
         conf: the job's (base) configuration if already made (else it is generated, a few ms).
@@ -211,7 +227,9 @@ def demo_inputs_hash(job: Job, conf=None) -> str:
     settings = config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill,
                            generator=False, options=job.options)
     parts = [settings, job.optimizer_seed(), conf.content_sha256()]
-    if job.after is not None:
+    if job.after_policy is not None:
+        parts += ["after-policy", job.after, str(job.after_policy_id)]
+    elif job.after is not None:
         from diffskill_ros.data.trajectory import read_meta
         prev = read_meta(Path(job.out) / job.after_filename)
         parts += ["after", job.after, str(prev.extra.get("demo_inputs_hash", ""))]
@@ -306,7 +324,10 @@ def make_demo(job: Job, chash: str):
     task = env.task
     conf = base = make_configuration(task, job.split, job.index, job.seed, job.profile)
     chain_info = {}
-    if job.after is not None:
+    if job.after_policy is not None:
+        from diffskill_ros.generate.policy_chain import policy_chain_configuration
+        conf, chain_info = policy_chain_configuration(env, job, base)
+    elif job.after is not None:
         conf, chain_info = chain_configuration(env, job, base)
     cfg = trajopt_config(task, job)
     res = solve(env, conf, job.skill, cfg, horizon=job.horizon, desc=f"{job.split}[{job.index}]/{job.skill}")

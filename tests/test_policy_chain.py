@@ -1,0 +1,108 @@
+"""Policy chains (``generate --after SKILL --after-policy MODELS``): the next skill's demo starts
+where the models' own plan leaves the dough after its first skill, as evaluation runs it."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from diffskill_ros.data import read_trajectory
+from diffskill_ros.generate import generate
+from diffskill_ros.generate.__main__ import main as cli_main
+
+H = 3
+PLAN = (8, 2)  # planner seeds, iterations: tiny, the procedure is the same at (1000, 500)
+
+
+def _gen(out, **kw):
+    return generate("LiftSpread", 1, out, workers=0, profile="tiny", iterations=0, progress=False, horizon=H,
+                    log=lambda s: None, start=0, stages=["spatula_sphere->flat_box"], **kw)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    from diffskill_ros.train import TrainConfig
+    from diffskill_ros.train.run import train_run
+    root = tmp_path_factory.mktemp("pchain")
+    assert _gen(root / "ds", skills=["spatula"])["done"] == 1
+    assert _gen(root / "ds", skills=["rolling_pin"])["done"] == 1
+    cfg = TrainConfig(vae_epochs=1, skill_epochs=1, bc_epochs=0, batch_size=4, vae_batch_size=4, n_buffer_neg=4,
+                      n_random_neg=4, head_hidden=(16,), tensorboard=False, progress=False, stage="vae")
+    train_run(root / "ds", root / "run", cfg)
+    train_run(root / "ds", root / "run", dataclasses.replace(cfg, stage="skills"))
+    (root / "run" / "planner.json").write_text('{"objective": "log"}\n')
+    return root / "run"
+
+
+def test_policy_chain_starts_where_the_models_plan_leaves_the_dough(run, tmp_path):
+
+    import diffskill_ros.generate.jobs as jobs
+    from diffskill_ros.evaluation.imitation_gap import demo_start
+    from diffskill_ros.generate.policy_chain import policy_id, split_chain_name
+    from diffskill_ros.models.checkpoint import load_skill_models
+    from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig
+    from diffskill_ros.planning.execute import SkillExecutor, execute_plan, models_policy
+    from diffskill_ros.planning.search import plan_goal_images, plan_with_models
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import make_configuration
+
+    out = tmp_path / "ds"
+    s = _gen(out, skills=["rolling_pin"], after="spatula", after_policy=str(run), after_plan=PLAN)
+    assert s["done"] == 1, s["errors"]  # no spatula demo needed
+    pid = policy_id(run, *PLAN)
+    (f,) = out.glob("*.npz")
+    assert f.name == f"train_00000_rolling_pin-after-spatula-policy-{pid}.npz"
+    assert split_chain_name(f.stem.split("_", 2)[2]) == ("rolling_pin", "spatula", pid)
+    c = read_trajectory(f)
+    base = make_configuration(load_task("LiftSpread"), "train", 0, 0, "tiny")
+    assert c.meta.skill == "rolling_pin" and c.meta.extra["stage"] == "after_spatula->" + base.stage.split("->")[1]
+    assert c.meta.extra["after_policy_id"] == pid and c.meta.extra["after_plan"] == list(PLAN)
+    assert 1 <= c.meta.extra["after_policy_steps"] <= ExecutorConfig().max_steps
+    # The chain start is the documented procedure, step by step: plan (spatula, pin) with the
+    # models' planner.json, run the spatula's policy toward the first decoded subgoal, reset, settle.
+    models = load_skill_models(run, parts=("vae", "skills"))
+    models.eval()
+    env = jobs.get_env("LiftSpread", "tiny")
+    env.reset(base)
+    goal = env.goal_images()
+    obs = lambda rgb, depth: models.observation(rgb, depth)[None]  # noqa: E731
+    cfg = PlannerConfig(horizon=2, n_seeds=PLAN[0], iterations=PLAN[1], objective="log")
+    spat, pin = (models.config.action_tools.index(n) for n in ("spatula", "rolling_pin"))
+    res = plan_with_models(models, obs(*env.render()), obs(*goal), cfg, [(spat, pin)])
+    rgb, depth = plan_goal_images(models, res.latents, goal, cfg)
+    execute_plan(env, SkillExecutor(models_policy(models), [spat], [obs(rgb[0], depth[0])], env.action_dim), obs,
+                 record=False)
+    x = env.particles()
+    assert float(np.abs(x - base.init_particles).max()) > 1e-3  # the spatula moved the dough
+    job = jobs.Job("LiftSpread", "train", 0, 0, "rolling_pin", "tiny", "fast", 0, str(out), horizon=H,
+                   after="spatula", after_policy=str(run), after_policy_id=pid, after_plan=PLAN)
+    from diffskill_ros.generate.policy_chain import policy_chain_configuration
+    conf, info = policy_chain_configuration(env, job, base)
+    np.testing.assert_allclose(conf.init_particles, x, atol=1e-6)
+    np.testing.assert_array_equal(conf.goal_particles, base.goal_particles)
+    assert info["after_ni"] == pytest.approx(c.meta.extra["after_ni"], abs=1e-6)
+    np.testing.assert_allclose(demo_start(env, out, f.name, c).init_particles, x, atol=1e-6)  # imitation_gap
+    # Resume skips it; another planner budget is other models' chain, a file beside it.
+    assert _gen(out, skills=["rolling_pin"], after="spatula", after_policy=str(run), after_plan=PLAN)["skipped"] == 1
+    assert _gen(out, skills=["rolling_pin"], after="spatula", after_policy=str(run), after_plan=(4, 1))["done"] == 1
+    assert len(list(out.glob("*-policy-*.npz"))) == 2
+    # Models changed after the jobs were planned: refused, not silently another chain.
+    with pytest.raises(ValueError, match="not the deadbeef"):
+        policy_chain_configuration(env, dataclasses.replace(job, after_policy_id="deadbeef"), base)
+
+
+def test_policy_chain_bad_input_fails_before_anything_is_written(run, tmp_path, capsys):
+    from diffskill_ros.models.checkpoint import CheckpointError
+    out = tmp_path / "x"
+    with pytest.raises(ValueError, match="needs after"):
+        _gen(out, skills=["rolling_pin"], after_policy=str(run))
+    with pytest.raises(ValueError, match="a policy chain has none"):
+        _gen(out, skills=["rolling_pin"], after="spatula", after_policy=str(run), after_min_ni=0.5)
+    with pytest.raises(ValueError, match="after_plan"):
+        _gen(out, skills=["rolling_pin"], after="spatula", after_policy=str(run), after_plan=(0, 5))
+    with pytest.raises(CheckpointError):
+        _gen(out, skills=["rolling_pin"], after="spatula", after_policy=str(tmp_path / "none"))
+    assert not out.exists()
+    assert cli_main(["--task", "LiftSpread", "--configs", "1", "--profile", "tiny", "--out", str(out),
+                     "--tools", "rolling_pin", "--after", "spatula", "--after-policy", str(tmp_path / "none")]) == 2
+    assert "checkpoint.json" in capsys.readouterr().err and not out.exists()
