@@ -35,7 +35,6 @@ def run(tmp_path_factory):
 
 
 def test_policy_chain_starts_where_the_models_plan_leaves_the_dough(run, tmp_path):
-
     import diffskill_ros.generate.jobs as jobs
     from diffskill_ros.evaluation.imitation_gap import demo_start
     from diffskill_ros.generate.policy_chain import policy_id, split_chain_name
