@@ -306,6 +306,32 @@ def test_vae_beta_sets_the_latent_spread_and_a_continued_run_keeps_it(tmp_path, 
         TrainConfig(vae_beta=-1.0)
 
 
+def test_vae_warm_start_from_another_dataset_run(tmp_path):
+    """``vae_init``: stage 1 starts from another run's VAE (trained on a smaller dataset); at zero
+    epochs the new run's VAE is that one, on the new dataset's manifest; bad sources fail clearly."""
+    make_synthetic_dataset(tmp_path / "small", n_traj=4, T=3, seed=0)
+    make_synthetic_dataset(tmp_path / "big", n_traj=6, T=3, seed=1)
+    base = TrainConfig(stage="vae", vae_epochs=2, vae_batch_size=8, tensorboard=False, progress=False)
+    train_run(tmp_path / "small", tmp_path / "a", base)
+    m = train_run(tmp_path / "big", tmp_path / "b", dataclasses.replace(base, vae_epochs=0, vae_init=str(tmp_path / "a")))
+    a, b = load_skill_models(tmp_path / "a", parts=("vae",)), load_skill_models(tmp_path / "b", parts=("vae",))
+    for k, v in a.vae.state_dict().items():
+        torch.testing.assert_close(b.vae.state_dict()[k], v, rtol=0, atol=0)
+    doc = json.loads((tmp_path / "a" / "checkpoint.json").read_text())
+    assert m["vae_init"] == str(tmp_path / "a") and m["vae_init_sha256"] == doc["weights"]["vae"]
+    assert json.loads((tmp_path / "b" / "checkpoint.json").read_text())["dataset_manifest_sha256"] != \
+        doc["dataset_manifest_sha256"]
+    # Without it the VAE starts fresh, elsewhere.
+    fresh = train_run(tmp_path / "big", tmp_path / "c", dataclasses.replace(base, vae_epochs=0))
+    assert "vae_init" not in fresh
+    c = load_skill_models(tmp_path / "c", parts=("vae",))
+    assert any(not torch.equal(c.vae.state_dict()[k], v) for k, v in a.vae.state_dict().items() if v.is_floating_point())
+    with pytest.raises(CheckpointError, match="not found"):
+        train_run(tmp_path / "big", tmp_path / "d", dataclasses.replace(base, vae_init=str(tmp_path / "none")))
+    with pytest.raises(ValueError, match="warm-starts the 'vae' stage"):
+        TrainConfig(stage="skills", vae_init=str(tmp_path / "a"))
+
+
 def test_cli_parser():
     with pytest.raises(SystemExit) as e:
         build_parser().parse_args(["--help"])
@@ -314,7 +340,9 @@ def test_cli_parser():
     cfg = config_from_args(build_parser().parse_args(
         ["--data", "d", "--out", "o", "--stage", "vae", "--epochs", "3", "--bc-epochs", "1", "--head-hidden", "1024,1024"]))
     assert (cfg.stage, cfg.vae_epochs, cfg.skill_epochs, cfg.bc_epochs, cfg.head_hidden) == ("vae", 3, 3, 1, (1024, 1024))
-    assert cfg.skill_by_stage == () and cfg.policy_shift == 0
+    assert cfg.skill_by_stage == () and cfg.policy_shift == 0 and cfg.vae_init is None
+    assert config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--vae-init", "runs/a"])).vae_init \
+        == "runs/a"
     assert config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--policy-shift", "4"])).policy_shift == 4
     with pytest.raises(ValueError, match="policy_shift"):
         TrainConfig(policy_shift=-1)

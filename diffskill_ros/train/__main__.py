@@ -37,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vae-beta", type=float, default=d.vae_beta,
                    help=f"the VAE's KL weight (default {d.vae_beta}, the reference's; lower keeps small dough "
                         "in the latents)")
+    p.add_argument("--vae-init", default=None, metavar="RUN",
+                   help="start the VAE from RUN's VAE weights (a run or bundle with the same VAE architecture), "
+                        "e.g. the VAE of a smaller version of this dataset, with fewer --vae-epochs; "
+                        "default: a fresh VAE")
     p.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default {d.lr})")
     p.add_argument("--n-buffer-neg", type=int, default=d.n_buffer_neg, help="feasibility negatives from other demos")
     p.add_argument("--n-random-neg", type=int, default=d.n_random_neg, help="feasibility negatives from N(0, I)")
@@ -104,7 +108,7 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         stage=a.stage, seed=a.seed, split_seed=a.split_seed, val_fraction=a.val_fraction,
         vae_epochs=ep(a.vae_epochs, d.vae_epochs), skill_epochs=ep(a.skill_epochs, d.skill_epochs),
         bc_epochs=ep(a.bc_epochs, d.bc_epochs), vae_batch_size=a.vae_batch_size,
-        vae_beta=a.vae_beta, batch_size=a.batch_size, lr=a.lr,
+        vae_beta=a.vae_beta, vae_init=a.vae_init, batch_size=a.batch_size, lr=a.lr,
         n_buffer_neg=a.n_buffer_neg, n_random_neg=a.n_random_neg, head_hidden=a.head_hidden,
         policy_strides=a.policy_strides, policy_ensemble=a.policy_ensemble,
         policy_shift=a.policy_shift, goal_recon_p=a.goal_recon_p,

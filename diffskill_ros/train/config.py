@@ -21,6 +21,10 @@ class TrainConfig:
         skill_epochs: stage-2 epochs; one epoch = (training transitions per tool / batch_size) steps.
         bc_epochs: BC epochs; one epoch = (all training transitions / batch_size) steps.
         vae_batch_size: VAE batch.
+        vae_init: a run directory (or bundle) whose VAE weights stage 1 starts from instead of a
+            fresh initialisation (a warm start, not in the reference): after demos are added to a
+            dataset, a few epochs from the VAE of the smaller set instead of all of them from
+            scratch. Its VAE architecture must be this run's (the KL weight may differ). None = fresh.
         vae_beta: the VAE's KL weight (reference 1). Lower it where the dough is a small part of
             the image: at 1, CutRearrange's VAE kept 2.4 nats and encoded only the tools (latent
             spread across scenes 0.002-0.06 per dimension; its reconstructions lost the pieces).
@@ -96,6 +100,7 @@ class TrainConfig:
     bc_epochs: int = 30
     vae_batch_size: int = 64
     vae_beta: float = 1.0
+    vae_init: str | None = None
     batch_size: int = 128
     lr: float = 1e-3
     hindsight_p: float = 0.5
@@ -159,6 +164,9 @@ class TrainConfig:
             raise ValueError(f"need lr > 0 and latent_noise >= 0, got {self.lr}, {self.latent_noise}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+
+        if self.vae_init is not None and "vae" not in self.stages():
+            raise ValueError(f"vae_init warm-starts the 'vae' stage; stage {self.stage!r} does not train it")
 
     def stages(self) -> tuple[str, ...]:
         """The stages to run, in order."""

@@ -52,6 +52,24 @@ def model_config_for(ds: DemoDataset, cfg: TrainConfig) -> SkillModelsConfig:
         policy_ensemble=cfg.policy_ensemble)
 
 
+def warm_start_vae(models: SkillModels, source: str | os.PathLike) -> dict[str, Any]:
+    """Load ``source``'s VAE weights into ``models.vae`` (``TrainConfig.vae_init``).
+
+    Returns:
+        {'vae_init', 'vae_init_sha256'}: the source and its VAE weights' SHA-256 (for metrics.json).
+
+    Raises:
+        CheckpointError: ``source`` has no valid VAE (missing, corrupt, wrong SHA-256 or shapes), or
+            its architecture differs from this run's (the KL weight, a training setting, may differ).
+    """
+    src = load_skill_models(source, parts=("vae",))
+    arch = src.config.vae
+    if dataclasses.replace(arch, beta=models.config.vae.beta) != models.config.vae:
+        raise CheckpointError(f"{source}: its VAE architecture {arch} is not this run's {models.config.vae}")
+    models.vae.load_state_dict(src.vae.state_dict())
+    return {"vae_init": str(source), "vae_init_sha256": read_checkpoint_info(source)["weights"]["vae"]}
+
+
 def _stored_vae_beta(run: Path) -> float | None:
     """The VAE KL weight in the run's checkpoint.json (None if it names none; a corrupt file raises
     :class:`CheckpointError`, as loading it would)."""
@@ -125,6 +143,8 @@ def train_run(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Trai
         raise CheckpointError(f"{run / CHECKPOINT_JSON} not found: run --stage vae first (or --stage all)")
     else:
         models = SkillModels(mcfg, data.norm)
+    if cfg.vae_init is not None:
+        metrics.update(warm_start_vae(models, cfg.vae_init))
     metrics.update({"task": ds.task, "n_trajectories": ds.n_traj, "n_train": int(ds.train_idx.size),
                     "n_val": int(ds.val_idx.size), "n_frames": int(ds.rgb.shape[0]),
                     "dataset_manifest_sha256": ds.manifest_digest})
