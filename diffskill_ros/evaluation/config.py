@@ -141,7 +141,9 @@ class EvalConfig:
 
     def plan_fingerprint(self) -> str:
         """Hash of every setting that changes a plan: :meth:`fingerprint`'s less the execution-only
-        ones (executor, metric, ``planner.last_subgoal``: which image the last skill is given)."""
+        ones (executor, metric, ``planner.last_subgoal``: which image the last skill is given)
+        and less the policies (their config and weights: ``planning_weights_digest`` hashes the
+        skills part's heads only), so fine-tuned policies execute the plans of their starting models."""
         return self._settings_hash(plan_only=True)
 
     def _settings_hash(self, plan_only: bool) -> str:
@@ -171,6 +173,11 @@ class EvalConfig:
                 d["models"] = {"config": {k: v for k, v in c.get("config", {}).items() if k != "bc" or "bc" in parts},
                                "normalization": c.get("normalization"),
                                "weights": {p: c.get("weights", {}).get(p) for p in parts}}
+                if plan_only:  # a plan depends on the VAE and the heads, not on the policies
+                    from diffskill_ros.models.checkpoint import planning_weights_digest
+                    for k in ("policy", "policy_ensemble"):
+                        d["models"]["config"].pop(k, None)
+                    d["models"]["weights"]["skills"] = planning_weights_digest(self.models_dir())
             except ValueError:
                 d["models"] = ckpt.read_text()
             if self.planner.latent_prior == "data":  # the planner searches where this file says

@@ -18,6 +18,7 @@ dataset manifest hash matches the caller's.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -60,6 +61,30 @@ def write_part_file(state: Mapping[str, torch.Tensor], path: str | os.PathLike, 
     os.chmod(tmp, 0o644)  # safetensors writes 0600; bundles are shared (git, other users)
     os.replace(tmp, path)
     return file_sha256(path)
+
+
+#: the skills part's tensors a plan depends on (with the VAE): the heads, not the policies.
+PLANNING_PREFIXES = ("feasibility.", "reward.")
+
+
+def planning_weights_digest(run_dir: str | os.PathLike) -> str | None:
+    """SHA-256 of the skills part's feasibility and reward tensors (names, dtypes, shapes, bytes).
+
+    Plans depend on the VAE and these heads only, so models whose policies were fine-tuned
+    (``train.finetune``) plan as the models they started from, and this digest says so where
+    the skills file's SHA-256 cannot. None if the file is missing or unreadable.
+    """
+    from safetensors import safe_open
+    h = hashlib.sha256()
+    try:
+        with safe_open(str(Path(run_dir) / part_file("skills")), "pt") as f:
+            for name in sorted(k for k in f.keys() if k.startswith(PLANNING_PREFIXES)):
+                t = f.get_tensor(name).contiguous()
+                h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+                h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    except (SafetensorError, OSError, ValueError, RuntimeError):
+        return None
+    return h.hexdigest()
 
 
 def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iterable[str], manifest_digest: str,

@@ -24,7 +24,7 @@ def plot_loss_curves(log_csv: str | os.PathLike, out_png: str | os.PathLike) -> 
     for r in rows:
         if r["name"] in ("loss", "total"):
             curves[r["stage"]][r["split"]].append((int(r["epoch"]), float(r["value"])))
-    stages = [s for s in ("vae", "skills", "bc") if s in curves]
+    stages = [s for s in ("vae", "skills", "bc", "finetune") if s in curves]
     fig, axes = plt.subplots(1, max(len(stages), 1), figsize=(4.5 * max(len(stages), 1), 3.4), squeeze=False)
     for ax, stage in zip(axes[0], stages):
         for split, pts in sorted(curves[stage].items()):

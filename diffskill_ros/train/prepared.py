@@ -39,11 +39,13 @@ class PreparedData:
     reward_target: torch.Tensor
 
     @classmethod
-    def from_dataset(cls, ds: DemoDataset) -> "PreparedData":
-        """Fit the normalisation on the training split and convert everything once."""
-        train_frames = ds.frames_of(ds.train_idx)
-        norm = Normalization.fit(np.concatenate([ds.depth[train_frames].ravel(), ds.goal_depth[ds.train_idx].ravel()]),
-                                 -ds.emd[train_frames])
+    def from_dataset(cls, ds: DemoDataset, norm: Normalization | None = None) -> "PreparedData":
+        """Convert everything once, normalised with ``norm`` or, when None, a normalisation fitted on
+        the training split (a fine-tune passes the models' own: their inputs keep their scale)."""
+        if norm is None:
+            train_frames = ds.frames_of(ds.train_idx)
+            norm = Normalization.fit(np.concatenate([ds.depth[train_frames].ravel(),
+                                                     ds.goal_depth[ds.train_idx].ravel()]), -ds.emd[train_frames])
         obs = torch.from_numpy(norm.rgbd_to_numpy(ds.rgb, ds.depth)).half()
         goals = torch.from_numpy(norm.rgbd_to_numpy(ds.goal_rgb, ds.goal_depth)).half()
         after = torch.from_numpy(norm.rgbd_to_numpy(ds.after_rgb, ds.after_depth)).half()
