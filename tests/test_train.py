@@ -358,6 +358,7 @@ def test_bench_train_smoke():
     assert set(r["stages"]) == {"vae", "skills", "bc"}
     assert all(s["samples_per_s"] > 0 and s["wall_s"] > 0 for s in r["stages"].values())
     assert r["projected_full_training_s"] > 0 and 0 < r["policy_shift_ms_per_batch"] < 1e4
+    assert r["finetune"]["samples_per_s"] > 0 and r["finetune"]["tools"] == ["rolling_pin"]
 
 
 def test_policy_goals_swap_in_reconstructions_where_asked(tmp_path):

@@ -29,8 +29,11 @@ def bench_train(n_configs: int = 20, horizon: int = 50, tools: tuple[str, ...] =
 
     Returns:
         ``{"dataset": {...}, "stages": {stage: {"wall_s", "samples_per_s", "epochs", "s_per_epoch"}},
-        "projected_full_training_s", "policy_shift_ms_per_batch", "metrics": held-out metrics}``.
+        "projected_full_training_s", "policy_shift_ms_per_batch", "finetune": one epoch of
+        ``train.finetune`` on the rolling pin's demos of a second synthetic set ({"wall_s",
+        "samples_per_s"}), "metrics": held-out metrics}``.
     """
+    from diffskill_ros.train.finetune import FinetuneConfig, finetune_policies
     from diffskill_ros.train.run import train_run
 
     tmp = tempfile.TemporaryDirectory() if workdir is None else None
@@ -44,6 +47,9 @@ def bench_train(n_configs: int = 20, horizon: int = 50, tools: tuple[str, ...] =
         t0 = time.perf_counter()
         m = train_run(root / "data", root / "run", cfg)
         total = time.perf_counter() - t0
+        make_synthetic_dataset(root / "new", max(n_configs // 2, 5), T=horizon, tools=tools, seed=seed + 1)
+        ft = finetune_policies(root / "new", root / "ft", FinetuneConfig(
+            init=str(root / "run"), tools=(tools[0],), epochs=1, num_threads=num_threads, seed=seed, progress=False))
     finally:
         if tmp:
             tmp.cleanup()
@@ -60,6 +66,8 @@ def bench_train(n_configs: int = 20, horizon: int = 50, tools: tuple[str, ...] =
             "num_threads": num_threads, "stages": stages, "total_wall_s": total,
             "projected_full_training_s": projected, "full_epochs": full,
             "policy_shift_ms_per_batch": bench_random_shift(batch=TrainConfig().batch_size),
+            "finetune": {"wall_s": ft["finetune/wall_s"], "samples_per_s": ft["finetune/samples_per_s"],
+                         "tools": ft["finetune/tools"]},
             "metrics": {k: v for k, v in m.items() if isinstance(v, float) and not k.endswith(("_wall_s", "_per_s"))}}
 
 

@@ -213,7 +213,7 @@ def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, c
     opt = torch.optim.Adam(params, lr=cfg.lr)
     n_tr = max(int(data.index.horizon[data.tool_trajs(k, "train")].sum()) for k in tools)
     steps = max(1, int(np.ceil(n_tr / cfg.batch_size)))
-    t0 = time.perf_counter()
+    n_samples, t0 = 0, time.perf_counter()
     try:
         for epoch in range(1, cfg.epochs + 1):
             models.train()
@@ -229,6 +229,7 @@ def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, c
                 loss.backward()
                 opt.step()
                 total_sum += float(loss.detach())
+                n_samples += len(tools) * cfg.batch_size
             units, summary = held_out()
             logger.log("finetune", epoch, "train", {"total": total_sum / steps})
             logger.log("finetune", epoch, "val", {"total": sum(units.values()), **summary})
@@ -251,7 +252,8 @@ def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, c
             metrics.pop(key)
     metrics.update({f"finetune/before/{n}": v for n, v in before.items()})
     metrics.update({f"finetune/after/{n}": v for n, v in after.items()})
-    metrics.update({"finetune/wall_s": wall, "finetune/tools": [names[k] for k in tools],
+    metrics.update({"finetune/wall_s": wall, "finetune/samples_per_s": n_samples / max(wall, 1e-9),
+                    "finetune/epochs": cfg.epochs, "finetune/tools": [names[k] for k in tools],
                     "finetune/n_train": int(sum(data.tool_trajs(k, "train").size for k in tools)),
                     "finetune/n_val": int(sum(data.tool_trajs(k, "val").size for k in tools)),
                     "finetune/data_manifest_sha256": ds.manifest_digest})
