@@ -58,6 +58,17 @@ def test_only_the_named_policy_moves_and_the_held_out_loss_does_not_rise(base, t
     assert planning_weights_digest(out) == planning_weights_digest(base / "run") is not None
 
 
+def test_a_float16_bundle_and_its_fine_tune_share_plans(base, tmp_path):
+    """The bundle's float16 heads, cast to float32 in the fine-tuned run, are the same heads."""
+    from diffskill_ros.models.export import export_bundle
+    export_bundle(base / "run", tmp_path / "bundle", half=("skills", "bc"))
+    finetune_policies(base / "new", tmp_path / "ft", FinetuneConfig(init=str(tmp_path / "bundle"), epochs=1,
+                                                                    progress=False))
+    a, b = EvalConfig(models=str(tmp_path / "bundle")), EvalConfig(models=str(tmp_path / "ft"))
+    assert a.plan_fingerprint() == b.plan_fingerprint() and a.fingerprint() != b.fingerprint()
+    assert a.plan_fingerprint() != EvalConfig(models=str(base / "run")).plan_fingerprint()  # rounded heads
+
+
 def test_heads_change_the_plan_fingerprint(base, tmp_path):
     import shutil
 

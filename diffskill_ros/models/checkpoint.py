@@ -68,19 +68,21 @@ PLANNING_PREFIXES = ("feasibility.", "reward.")
 
 
 def planning_weights_digest(run_dir: str | os.PathLike) -> str | None:
-    """SHA-256 of the skills part's feasibility and reward tensors (names, dtypes, shapes, bytes).
+    """SHA-256 of the skills part's feasibility and reward tensors (names, shapes, float32 values).
 
     Plans depend on the VAE and these heads only, so models whose policies were fine-tuned
     (``train.finetune``) plan as the models they started from, and this digest says so where
-    the skills file's SHA-256 cannot. None if the file is missing or unreadable.
+    the skills file's SHA-256 cannot. The values are hashed as the models compute with them,
+    in float32: a float16 bundle's heads and their float32 copy in a fine-tuned run are the
+    same heads. None if the file is missing or unreadable.
     """
     from safetensors import safe_open
     h = hashlib.sha256()
     try:
         with safe_open(str(Path(run_dir) / part_file("skills")), "pt") as f:
             for name in sorted(k for k in f.keys() if k.startswith(PLANNING_PREFIXES)):
-                t = f.get_tensor(name).contiguous()
-                h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+                t = f.get_tensor(name).float().contiguous()
+                h.update(f"{name}|{tuple(t.shape)}|".encode())
                 h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
     except (SafetensorError, OSError, ValueError, RuntimeError):
         return None
