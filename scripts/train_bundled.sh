@@ -32,12 +32,14 @@
 # among each sequence's best M seeds at the latents of their decoded subgoals; default 10 for
 # CutRearrange, docs/RESULTS.md session 23, none otherwise), HALF (parts stored as float16 by
 # `python -m diffskill_ros.models.export`; default "skills bc" for LiftSpread, whose run with 3-member
-# policies is 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s29, the default: the bundle's
-# own demos of docs/RESULTS.md sessions 25-29, i.e. spatula demos, rolling-pin demos chained after
-# them and on the board, the pin's at 80 iterations (SKILL_ITERS overrides) and smoothed at
-# smooth_weight 0.3, and its training flags: a 60-epoch VAE, 3 policy members, planner-mined
-# negatives, the log planner; CONFIGS and EXTRA_DEMOS then do not apply to LiftSpread; "generic":
-# the steps every other task runs).
+# policies is 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s32, the default: s29, then
+# the pin's policy fine-tuned on POLICY_CHAINS (default 200) pin demos from where those models' own
+# plan leaves the dough after the spatula (`generate --after-policy`, `train.finetune`, docs/RESULTS.md
+# session 32); s29: the bundle's own demos of docs/RESULTS.md sessions 25-29, i.e. spatula demos,
+# rolling-pin demos chained after them and on the board, the pin's at 80 iterations (SKILL_ITERS
+# overrides) and smoothed at smooth_weight 0.3, and its training flags: a 60-epoch VAE, 3 policy
+# members, planner-mined negatives, the log planner; CONFIGS and EXTRA_DEMOS then do not apply to
+# LiftSpread; "generic": the steps every other task runs).
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -65,7 +67,10 @@ for task in "${TASKS[@]}"; do
   run="runs/${task}_bundled"
   # LiftSpread's own recipe (LIFTSPREAD_RECIPE=s29): its demos (step 1) and training flags (step 2)
   ls29=0
-  [ "$task" = "LiftSpread" ] && [ "${SYNTHETIC:-0}" != "1" ] && [ "${LIFTSPREAD_RECIPE:-s29}" = "s29" ] && ls29=1
+  ls32=0
+  recipe=${LIFTSPREAD_RECIPE:-s32}
+  [ "$task" = "LiftSpread" ] && [ "${SYNTHETIC:-0}" != "1" ] && [ "$recipe" = "s29" -o "$recipe" = "s32" ] && ls29=1
+  [ "$ls29" = "1" ] && [ "$recipe" = "s32" ] && ls32=1
   if [ "${SYNTHETIC:-0}" = "1" ]; then
     data="data/${task}_synthetic"
     python - "$task" "$data" <<'PY'
@@ -167,6 +172,15 @@ PY
   HALF_ARGS=()
   [ -n "$half" ] && read -r -a ITEMS <<< "$half" && HALF_ARGS=(--half "${ITEMS[@]}")
   python -m diffskill_ros.models.export --run "$run" --out "models/$task" --planner "$planner" "${HALF_ARGS[@]}"
+  if [ "$ls32" = "1" ]; then
+    # 3b. (s32) the pin's demos from where these models' plan leaves the dough after the spatula
+    # (policy chains), the pin's policy fine-tuned on them (the rest kept), bundled in their place
+    "${G[@]}" --out "${data}_chains" --configs "${POLICY_CHAINS:-200}" --stages "$S" --tools rolling_pin \
+      --after spatula --after-policy "models/$task"
+    python -m diffskill_ros.train.finetune --init "models/$task" --data "${data}_chains" --tools rolling_pin \
+      --out "${run}_ft" --threads "$THREADS" --no-progress
+    python -m diffskill_ros.models.export --run "${run}_ft" --out "models/$task" --planner "$planner" "${HALF_ARGS[@]}"
+  fi
   du -sh "models/$task"
   # 4. evaluation on the fixed test split with the bundled models
   python -m diffskill_ros.evaluate --task "$task" --method diffskill --configs "$EVAL_CONFIGS" \
