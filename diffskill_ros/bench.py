@@ -190,7 +190,7 @@ BENCHES: dict[str, Callable[[argparse.Namespace], Any]] = {
     "gym": lambda a: _delegate("diffskill_ros.rl.bench", "bench_gym", task=a.task, profile=a.profile),
     "ros": lambda a: _delegate("ros_tools.bench", "ros_benchmark"),
     "planner": lambda a: _delegate("diffskill_ros.planning", "bench_planner", task=a.task, models_dir=a.models,
-                                   threads=a.threads, fused=not a.autograd),
+                                   threads=a.threads, fused=not a.autograd, dtype=a.dtype),
     "policy": lambda a: _delegate("diffskill_ros.planning", "bench_policy", task=a.task, models_dir=a.models,
                                   threads=a.threads),
 }
@@ -216,6 +216,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default=None, help="trained models directory (planner, policy; the planner then runs with "
                                                      "its planner.json settings, as planner_node does; default untrained "
                                                      "heads of the task's layout: timing does not depend on weights)")
+    ap.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"),
+                    help="planner precision (default auto: bfloat16 on CPUs with native bf16, e.g. AVX512-BF16, "
+                         "else float32, as evaluate and planner_node)")
     ap.add_argument("--autograd", action="store_true",
                     help="planner: time the autograd path instead of the fused loss-and-gradient (PlannerConfig.fused)")
     ap.add_argument("--json", action="store_true", help="also print one JSON line")

@@ -302,3 +302,17 @@ def test_data_latent_prior_episodes_and_their_fingerprint(tiny_models, tmp_path)
     assert cli.planner.latent_prior == "data"
     assert config_from_args(build_parser().parse_args(["--models", str(models), "--latent-prior", "standard"])
                             ).planner.latent_prior == "standard"
+
+
+def test_the_planner_precision_is_hashed_as_it_resolves_on_this_cpu(tiny_models, tmp_path):
+    """'auto' is bfloat16 or float32 by CPU: episodes record which, so a run resumed on a machine
+    of the other kind plans again instead of mixing the two."""
+    from diffskill_ros.planning.config import resolve_dtype
+    base = tiny_config(tiny_models, tmp_path)
+    base = dataclasses.replace(base, planner=dataclasses.replace(base.planner, dtype="auto"))
+    here = resolve_dtype("auto")
+    other = "float32" if here == "bfloat16" else "bfloat16"
+    same = dataclasses.replace(base, planner=dataclasses.replace(base.planner, dtype=here))
+    diff = dataclasses.replace(base, planner=dataclasses.replace(base.planner, dtype=other))
+    assert same.fingerprint() == base.fingerprint() and same.plan_fingerprint() == base.plan_fingerprint()
+    assert diff.fingerprint() != base.fingerprint() and diff.plan_fingerprint() != base.plan_fingerprint()

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig, bundle_auto
+from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig, bundle_auto, resolve_dtype
 
 #: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).
 _PLANNER_DEFAULTS_BEFORE_THEY_EXISTED = {"objective": "product", "rerank": 0, "last_subgoal": "decoded",
@@ -165,6 +165,10 @@ class EvalConfig:
         # how the gradient is computed (fused or autograd) is not a setting of the result: the same
         # loss, equal up to float rounding, like the thread count (which is not hashed either)
         d["planner"].pop("fused", None)
+        # ... but the precision is: 'auto' is bfloat16 on a CPU with native bf16 and float32 elsewhere,
+        # whose plans differ by more than rounding, so an evaluation resumed on another machine
+        # does not mix the two
+        d["planner"]["dtype"] = resolve_dtype(d["planner"]["dtype"])
         parts = self.model_parts()
         ckpt = self.models_dir() / "checkpoint.json"
         if parts and ckpt.exists():
