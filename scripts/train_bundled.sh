@@ -33,7 +33,7 @@
 # CutRearrange, docs/RESULTS.md session 23, none otherwise), HALF (parts stored as float16 by
 # `python -m diffskill_ros.models.export`; default "skills bc" for LiftSpread, whose run with 3-member
 # policies is 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s32, the default: s29, then
-# the pin's policy fine-tuned on POLICY_CHAINS (default 200) pin demos from where those models' own
+# the pin's policy fine-tuned (FINETUNE_SEED, default 1) on POLICY_CHAINS (default 200) pin demos from where those models' own
 # plan leaves the dough after the spatula (`generate --after-policy`, `train.finetune`, docs/RESULTS.md
 # session 32); s29: the bundle's own demos of docs/RESULTS.md sessions 25-29, i.e. spatula demos,
 # rolling-pin demos chained after them and on the board, the pin's at 80 iterations (SKILL_ITERS
@@ -178,7 +178,7 @@ PY
     "${G[@]}" --out "${data}_chains" --configs "${POLICY_CHAINS:-200}" --stages "$S" --tools rolling_pin \
       --after spatula --after-policy "models/$task"
     python -m diffskill_ros.train.finetune --init "models/$task" --data "${data}_chains" --tools rolling_pin \
-      --out "${run}_ft" --threads "$THREADS" --no-progress
+      --out "${run}_ft" --threads "$THREADS" --no-progress --seed "${FINETUNE_SEED:-1}"
     python -m diffskill_ros.models.export --run "${run}_ft" --out "models/$task" --planner "$planner" "${HALF_ARGS[@]}"
   fi
   du -sh "models/$task"

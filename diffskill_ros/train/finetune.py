@@ -173,7 +173,8 @@ def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, c
     if cfg.goal_recon_p > 0:
         zf, zg = cache_latents(models, data)
         recon = _Reconstructions(reconstruct(models, zf), reconstruct(models, zg))
-    rng, val_rng = np.random.default_rng([cfg.seed, 11]), np.random.default_rng([cfg.seed, 12])
+    # the held-out batch depends on the split only, so runs with other training seeds are compared on it
+    rng, val_rng = np.random.default_rng([cfg.seed, 11]), np.random.default_rng([cfg.split_seed, 12])
 
     def batch(k: int, split: str, n: int, r: np.random.Generator):
         pb = sample_policy_batch(data.index, data.tool_trajs(k, split), n, r, cfg.hindsight_p, data.done_orig)
