@@ -134,13 +134,12 @@ def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, c
     """
     from diffskill_ros.data.dataset import DemoDataset
     from diffskill_ros.models.checkpoint import load_skill_models, read_checkpoint_info, save_checkpoint
-    from diffskill_ros.models.policy import policy_members
     from diffskill_ros.train.logs import CSV_NAME, RunLogger
     from diffskill_ros.train.plots import plot_loss_curves
     from diffskill_ros.train.prepared import PreparedData
     from diffskill_ros.train.run import seed_everything
     from diffskill_ros.train.sampling import sample_policy_batch
-    from diffskill_ros.train.skills_stage import (_Reconstructions, cache_latents, policy_goals, policy_member_losses,
+    from diffskill_ros.train.skills_stage import (_Reconstructions, cache_latents, policy_goals, policy_unit_losses,
                                                   reconstruct)
     from tqdm import tqdm
 
@@ -153,16 +152,16 @@ def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, c
     parts = tuple(p for p in ("vae", "skills", "bc") if p in info.get("weights", {}))
     models = load_skill_models(init, parts=parts)
     mc = models.config
+    names = list(mc.action_tools)
+    unknown = [t for t in cfg.tools if t not in names]
+    if unknown:
+        raise ValueError(f"unknown tools {unknown}; the models' tools: {names}")
     ds = DemoDataset.load(data_dir, cfg.val_fraction, cfg.split_seed)
     if (ds.task, tuple(ds.action_tools)) != (mc.task, tuple(mc.action_tools)) or \
             tuple(tuple(ds.action_slices[t]) for t in ds.action_tools) != tuple(tuple(s) for s in mc.action_slices):
         raise ValueError(f"{data_dir}: task {ds.task!r} with tools {list(ds.action_tools)} is not the models' "
                          f"({mc.task!r}, {list(mc.action_tools)}) or their action layout differs")
     data = PreparedData.from_dataset(ds, norm=models.normalization)
-    names = list(mc.action_tools)
-    unknown = [t for t in cfg.tools if t not in names]
-    if unknown:
-        raise ValueError(f"unknown tools {unknown}; the models' tools: {names}")
     with_demos = [k for k in range(len(names)) if data.tool_trajs(k, "train").size]
     tools = [names.index(t) for t in cfg.tools] if cfg.tools else with_demos
     for k in tools:
@@ -190,9 +189,8 @@ def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, c
         units, summary = {}, {}
         for k in tools:
             pb, goals = val_batches[k]
-            for m, (la, ld) in enumerate(policy_member_losses(models, data, k, pb, goals)):
-                units[f"policies.{k}.members.{m}" if len(policy_members(models.policies[k])) > 1
-                      else f"policies.{k}"] = float(la) + float(ld)
+            per = policy_unit_losses(models, data, k, pb, goals)
+            units.update({u: float(la) + float(ld) for u, (la, ld) in per.items()})
             lo, hi = mc.action_slices[k]
             a, d = models.policies[k](data.frames(pb.frame), goals)
             target = data.actions[torch.from_numpy(pb.frame)][:, lo:hi]
@@ -224,7 +222,7 @@ def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, c
                 loss = 0.0
                 for k in tools:
                     pb, goals = batch(k, "train", cfg.batch_size, rng)
-                    per = policy_member_losses(models, data, k, pb, goals, shift=cfg.policy_shift)
+                    per = policy_unit_losses(models, data, k, pb, goals, shift=cfg.policy_shift).values()
                     loss = loss + torch.stack([la + ld for la, ld in per]).mean()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()

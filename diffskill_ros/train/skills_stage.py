@@ -113,6 +113,17 @@ def policy_member_losses(models: SkillModels, data: PreparedData, tool: int, pb:
     return out
 
 
+def policy_unit_losses(models: SkillModels, data: PreparedData, tool: int, pb: PolicyBatch,
+                       goals: torch.Tensor | None = None, shift: int = 0) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """:func:`policy_member_losses` keyed by the parameter prefix under which each member's best
+    weights are selected: ``policies.k`` for a single policy, ``policies.k.members.m`` for an
+    ensemble's members."""
+    per = policy_member_losses(models, data, tool, pb, goals, shift)
+    if len(per) == 1:
+        return {f"policies.{tool}": per[0]}
+    return {f"policies.{tool}.members.{m}": pair for m, pair in enumerate(per)}
+
+
 def feasibility_loss(models: SkillModels, tool: int, z_t: torch.Tensor, z_g: torch.Tensor, label: torch.Tensor,
                      weight: torch.Tensor) -> torch.Tensor:
     """Balanced (weights sum to 1) binary cross-entropy of f_tool on latent pairs."""
@@ -210,13 +221,11 @@ def _step_losses(models: SkillModels, data: PreparedData, s: _Sampler, batches: 
     out: dict[str, torch.Tensor] = {}
     units: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     for k in range(data.ds.n_tools):
-        per_member = policy_member_losses(models, data, k, *batches[f"pol{k}"],
-                                          shift=cfg.policy_shift if models.training else 0)
-        single = len(per_member) == 1
-        units.update({f"policies.{k}" if single else f"policies.{k}.members.{m}": pair
-                      for m, pair in enumerate(per_member)})
-        out[f"action_{k}"] = torch.stack([la for la, _ in per_member]).mean()
-        out[f"done_{k}"] = torch.stack([ld for _, ld in per_member]).mean()
+        per_unit = policy_unit_losses(models, data, k, *batches[f"pol{k}"],
+                                      shift=cfg.policy_shift if models.training else 0)
+        units.update(per_unit)
+        out[f"action_{k}"] = torch.stack([la for la, _ in per_unit.values()]).mean()
+        out[f"done_{k}"] = torch.stack([ld for _, ld in per_unit.values()]).mean()
         z_t, z_g = batches[f"feas{k}"]
         out[f"feas_{k}"] = feasibility_loss(models, k, z_t, z_g, s.label, s.weight)
     z_t, z_g, r = batches["reward"]
