@@ -72,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="re-score each sequence's best M seeds at the latents of their decoded subgoal images "
                          "and choose by that (0 = off, the reference); default auto: the models' planner.json, "
                          "else 0")
+    ap.add_argument("--reward-scale", type=float, default=p.reward_scale,
+                    help=f"planner reward weight: r_bar = exp(scale * min(R, 0)) ({p.reward_scale:g}, the reference); "
+                         f"higher trades the subgoals' feasibility for reaching the goal")
     ap.add_argument("--last-subgoal", default=p.last_subgoal, choices=("decoded", "goal"),
                     help="the last skill's goal image: its decoded subgoal (the reference) or the goal image itself")
     ap.add_argument("--planner-autograd", action="store_true",
@@ -106,7 +109,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         task=a.task, method=a.method, configs=a.configs, start=a.start, split=a.split, seed=a.seed, profile=a.profile,
         models=a.models, out=a.out, through_ros=a.through_ros,
         planner=PlannerConfig(horizon=a.horizon, n_seeds=a.seeds, iterations=a.iterations, lr=a.lr, dtype=a.dtype,
-                              objective=a.objective, fused=not a.planner_autograd, rerank=a.rerank,
+                              reward_scale=a.reward_scale, objective=a.objective, fused=not a.planner_autograd, rerank=a.rerank,
                               last_subgoal=a.last_subgoal, latent_prior=a.latent_prior),
         executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps, done_threshold=a.done_threshold),
         threads=a.threads,

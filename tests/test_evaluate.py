@@ -47,6 +47,9 @@ def test_cli_help_and_errors(tmp_path, capsys):
     assert "direct_execution_oracle" in capsys.readouterr().out
     cfg = config_from_args(build_parser().parse_args(["--task", "GatherTransport", "--configs", "3", "--seeds", "10"]))
     assert (cfg.task, cfg.configs, cfg.planner.n_seeds, cfg.planner.iterations) == ("GatherTransport", 3, 10, 500)
+    assert cfg.planner.reward_scale == 10.0  # the reference's r_bar = exp(10 min(R, 0))
+    scaled = config_from_args(build_parser().parse_args(["--task", "GatherTransport", "--reward-scale", "30"]))
+    assert scaled.planner.reward_scale == 30.0 and scaled.plan_fingerprint() != cfg.plan_fingerprint()
     assert main(["--method", "bc", "--through-ros"]) == 2
     assert main(["--models", str(tmp_path / "none"), "--configs", "1"]) == 1
     assert "no models" in capsys.readouterr().err

@@ -385,7 +385,8 @@ def test_skill_options_enter_the_hashes_only_when_on():
     assert skill_option_pairs({"action_hold": "1", "smooth_weight": 0.5}) == (("smooth_weight", 0.5),)  # off dropped
     assert job_settings_hash(jobs[0]) == job_settings_hash(plain[0])
     assert job_settings_hash(jobs[1]) != job_settings_hash(plain[1])
-    for bad in ({"x": 1}, {"action_hold": "2.5"}, {"action_hold": 0}, {"smooth_weight": "nan"}):
+    assert skill_option_pairs({"lift_restarts": "2"}) == (("lift_restarts", 2),)
+    for bad in ({"x": 1}, {"action_hold": "2.5"}, {"action_hold": 0}, {"smooth_weight": "nan"}, {"lift_restarts": 9}):
         with pytest.raises(ValueError):
             skill_option_pairs(bad)
     with pytest.raises(ValueError, match="skill_options names skills"):

@@ -202,3 +202,37 @@ def test_smooth_weight_penalises_action_changes(lift):
     assert tv1 < 0.5 * tv0
     # iteration 0 has zero actions: the term is 0 there, so the first losses agree
     assert r1.losses[0] == pytest.approx(r0.losses[0], rel=1e-6)
+
+
+def test_lift_restarts_try_lift_first_inits_and_keep_the_lowest_objective(lift):
+    """lift_restarts n adds n inits with the spatula's y at +1 for the first 10, 20, ... steps;
+    solve runs them all and returns the one of lowest objective (each restart's own result is
+    what optimize_actions gives from that init)."""
+    from diffskill_ros.trajopt.optimizer import _restart_inits
+    task, env, conf = lift
+    T = 12
+    cfg = TrajOptConfig.fast(task, iterations=2, lr=0.25, schedule="constant", settle_steps=1, lift_restarts=1)
+    inits = dict(_restart_inits(task, conf, "spatula", T, cfg))
+    y = task.action_slices()["spatula"].start + task.tool("spatula").action.names.index("y")
+    assert set(inits) == {"zeros", "lift10"}
+    assert (inits["lift10"][:10, y] == 1).all() and inits["lift10"][10:].sum() == 0
+    assert np.count_nonzero(inits["lift10"]) == 10
+    res = solve(env, conf, "spatula", cfg, horizon=T)
+    assert res.iterations == 2 * cfg.iterations
+    losses = {}
+    for name, a0 in inits.items():
+        env.reset(conf)
+        settle(env, cfg.settle_steps)
+        losses[name] = optimize_actions(env, "spatula", cfg, init=a0, horizon=T).best_loss
+    assert res.restart == min(losses, key=losses.get)
+    assert res.best_loss == pytest.approx(min(losses.values()), rel=1e-6)
+    # the longest lift leaves a step to act; a skill without a y action, or a bad count, is refused
+    long = dict(_restart_inits(task, conf, "spatula", T, cfg.replace(lift_restarts=2)))
+    assert (long["lift11"][:11, y] == 1).all() and long["lift11"][11:].sum() == 0
+    with pytest.raises(ValueError, match="lift_restarts"):
+        TrajOptConfig(lift_restarts=-1)
+    with pytest.raises(ValueError, match="lift_restarts"):
+        TrajOptConfig(lift_restarts=1.5)
+    with pytest.raises(ValueError, match="no tool"):
+        _restart_inits(task, conf, "rolling_pin", T, cfg)
+    assert preset("fast", task).lift_restarts == 0  # off by default (the reference)

@@ -31,8 +31,10 @@ def _gen_parser() -> argparse.ArgumentParser:
                    help="Adam iterations for some skills, overriding --iters for them (e.g. rolling_pin=80)")
     p.add_argument("--skill-opt", nargs="+", default=None, metavar="SKILL:FIELD=V",
                    help="optimiser settings for some skills: action_hold (steps each action is held, 1 = every "
-                        "step free) or smooth_weight (weight of sum_t ||a_t+1 - a_t||^2, 0 = off), e.g. "
-                        "rolling_pin:action_hold=5; part of the dataset's config hash")
+                        "step free), smooth_weight (weight of sum_t ||a_t+1 - a_t||^2, 0 = off) or lift_restarts (also "
+                        "try n inits that raise the tools first, y = +1 for 10, 20, ... steps; the lowest "
+                        "objective wins), e.g. rolling_pin:action_hold=5 spatula:lift_restarts=2; part of the "
+                        "dataset's config hash")
     p.add_argument("--reuse", nargs="+", default=(), metavar="DIR",
                    help="copy finished demos of the same jobs made with the same settings from these datasets "
                         "instead of recomputing them (e.g. the spatula demos when only --skill-iters "

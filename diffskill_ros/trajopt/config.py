@@ -55,6 +55,12 @@ class TrajOptConfig:
             (docs/RESULTS.md, session 27).
         smooth_weight: weight of the action-smoothness term sum_t ||a_{t+1} - a_t||^2 over the
             (T, A) normalized actions, added to the objective (0 = off, the reference).
+        lift_restarts: n >= 1 also tries n lift-first initialisations: the skill's tools' ``y``
+            action at +1 for the first 10, 20, ..., 10 n steps, the rest zeros; the restart with
+            the lowest objective wins (0 = off, the reference). From zeros, Adam on LiftSpread's
+            spatula pushes down and slides the dough along the floor, a local optimum the shape
+            loss's gradient never leaves (5 of 6 spatula_sphere -> flat_box demos at NI 0.2-0.37;
+            with a lift first 0.76-0.88, docs/RESULTS.md session 34).
     """
 
     iterations: int = 200
@@ -74,6 +80,7 @@ class TrajOptConfig:
     torch_threads: int | None = 1
     action_hold: int = 1
     smooth_weight: float = 0.0
+    lift_restarts: int = 0
 
     def __post_init__(self) -> None:
         if self.iterations < 0 or self.lr <= 0 or self.lr_final <= 0:
@@ -92,6 +99,8 @@ class TrajOptConfig:
             raise ValueError(f"action_hold must be an integer >= 1, got {self.action_hold!r}")
         if not self.smooth_weight >= 0:  # also refuses NaN
             raise ValueError(f"smooth_weight must be >= 0, got {self.smooth_weight!r}")
+        if int(self.lift_restarts) != self.lift_restarts or not 0 <= self.lift_restarts <= MAX_LIFT_RESTARTS:
+            raise ValueError(f"lift_restarts must be an integer in [0, {MAX_LIFT_RESTARTS}], got {self.lift_restarts!r}")
 
     def replace(self, **kw) -> "TrajOptConfig":
         """A copy with some fields changed."""
@@ -128,7 +137,11 @@ PRESETS = ("fast", "reference")
 #: Fields added after datasets were made with the optimiser, at their off values: a config hash
 #: leaves a field out at this value, so the datasets made before it existed keep their hash (and
 #: stay resumable and reusable). These are also the settings ``generate --skill-opt`` may set per skill.
-OPTIONAL_DEFAULTS: dict[str, int | float] = {"action_hold": 1, "smooth_weight": 0.0}
+OPTIONAL_DEFAULTS: dict[str, int | float] = {"action_hold": 1, "smooth_weight": 0.0, "lift_restarts": 0}
+#: lift_restarts at most this many (the longest lift, 10 n steps, must leave steps to act in a skill).
+MAX_LIFT_RESTARTS = 4
+#: steps each further lift-first restart holds the tools' ``y`` action at +1 (10, 20, ...).
+LIFT_STEPS = 10
 
 
 def hashed_settings(cfg: TrajOptConfig) -> dict:

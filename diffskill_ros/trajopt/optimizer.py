@@ -26,7 +26,7 @@ import torch
 
 from diffskill_ros.losses import ShapeMetric
 from diffskill_ros.sim.mpm import SimulationDiverged
-from diffskill_ros.trajopt.config import TrajOptConfig
+from diffskill_ros.trajopt.config import LIFT_STEPS, TrajOptConfig
 from diffskill_ros.trajopt.losses import SkillObjective
 
 
@@ -82,10 +82,35 @@ def settle(env, steps: int) -> None:
         env.step(zero)
 
 
+def _lift_inits(task, skill: str | None, T: int, n: int) -> list[tuple[str, np.ndarray]]:
+    """``TrajOptConfig.lift_restarts``: n initialisations with the skill's tools' ``y`` action at +1
+    for the first 10, 20, ... steps (at most T - 1), the rest zeros.
+
+    Raises:
+        ValueError: no tool of the skill has a ``y`` action (the option would do nothing).
+    """
+    tools = task.skill(skill).tools if skill else tuple(t.name for t in task.actuated_tools)
+    slices = task.action_slices()
+    dims = [slices[t].start + task.tool(t).action.names.index("y") for t in tools
+            if t in slices and "y" in task.tool(t).action.names]
+    if not dims:
+        raise ValueError(f"lift_restarts: no tool of {task.name}'s skill {skill or 'all'} ({list(tools)}) has a 'y' action")
+    inits = []
+    for i in range(1, n + 1):
+        k = min(LIFT_STEPS * i, T - 1)
+        a = np.zeros((T, task.action_dim), np.float32)
+        a[:k, dims] = 1.0
+        inits.append((f"lift{k}", a))
+    return inits
+
+
 def _restart_inits(task, configuration, skill: str | None, T: int, cfg: TrajOptConfig) -> list[tuple[str, np.ndarray]]:
-    """Initial action sequences: zeros, plus the reference's CutRearrange restarts."""
+    """Initial action sequences: zeros, the lift-first ones of ``cfg.lift_restarts``, and the
+    reference's CutRearrange restarts."""
     A = task.action_dim
     inits = [("zeros", np.zeros((T, A), np.float32))]
+    if cfg.lift_restarts:
+        inits += _lift_inits(task, skill, T, int(cfg.lift_restarts))
     if cfg.restarts != "auto" or task.name != "CutRearrange" or configuration is None:
         return inits
     # Reference: init_v % 3 == 1 (the cut dough, whose next skill moves a piece with the gripper).
@@ -280,7 +305,10 @@ def solve(env, configuration, skill: str | None, cfg: TrajOptConfig, horizon: in
         iterations += r.iterations
         for k, v in r.timings.items():
             timings[k] = timings.get(k, 0.0) + v
-        drop = (r.initial_loss - r.best_loss) / max(abs(r.initial_loss), 1e-12)
+        # The reference's CutRearrange rule: the largest relative loss drop. Lift restarts start
+        # from other losses than zeros (a lifted dough is far from a flat goal), so there the
+        # lowest objective wins: every restart minimises the same one.
+        drop = -r.best_loss if cfg.lift_restarts else (r.initial_loss - r.best_loss) / max(abs(r.initial_loss), 1e-12)
         if best is None or drop > best_drop:
             best, best_drop = r, drop
     assert best is not None
