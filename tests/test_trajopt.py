@@ -229,6 +229,7 @@ def test_lift_restarts_try_lift_first_inits_and_keep_the_lowest_objective(lift):
     # the longest lift leaves a step to act; a skill without a y action, or a bad count, is refused
     long = dict(_restart_inits(task, conf, "spatula", T, cfg.replace(lift_restarts=2)))
     assert (long["lift11"][:11, y] == 1).all() and long["lift11"][11:].sum() == 0
+    assert list(dict(_restart_inits(task, conf, "spatula", T, cfg.replace(lift_restarts=3)))) == ["zeros", "lift10", "lift11"]
     with pytest.raises(ValueError, match="lift_restarts"):
         TrajOptConfig(lift_restarts=-1)
     with pytest.raises(ValueError, match="lift_restarts"):

@@ -62,12 +62,17 @@ class TrajOptResult:
     iterations: int = 0
 
 
+def skill_tools(task, skill: str | None) -> tuple[str, ...]:
+    """Names of the tools ``skill`` moves (``None`` = every actuated tool)."""
+    return tuple(task.skill(skill).tools) if skill else tuple(t.name for t in task.actuated_tools)
+
+
 def skill_mask(task, skill: str | None) -> np.ndarray:
     """(A,) float32: 1 on the action dims of the skill's tools (``None`` or 'all' = every tool)."""
     A = task.action_dim
     if skill is None:
         return np.ones(A, np.float32)
-    tools = task.skill(skill).tools
+    tools = skill_tools(task, skill)
     m = np.zeros(A, np.float32)
     for name, sl in task.action_slices().items():
         if name in tools:
@@ -89,15 +94,14 @@ def _lift_inits(task, skill: str | None, T: int, n: int) -> list[tuple[str, np.n
     Raises:
         ValueError: no tool of the skill has a ``y`` action (the option would do nothing).
     """
-    tools = task.skill(skill).tools if skill else tuple(t.name for t in task.actuated_tools)
+    tools = skill_tools(task, skill)
     slices = task.action_slices()
-    dims = [slices[t].start + task.tool(t).action.names.index("y") for t in tools
-            if t in slices and "y" in task.tool(t).action.names]
+    dims = [slices[t].start + task.tool(t).action.names.index("y") for t in tools if "y" in task.tool(t).action.names]
     if not dims:
         raise ValueError(f"lift_restarts: no tool of {task.name}'s skill {skill or 'all'} ({list(tools)}) has a 'y' action")
     inits = []
-    for i in range(1, n + 1):
-        k = min(LIFT_STEPS * i, T - 1)
+    # a short horizon caps the lifts at T - 1 steps: each length once
+    for k in sorted({min(LIFT_STEPS * i, T - 1) for i in range(1, n + 1)}):
         a = np.zeros((T, task.action_dim), np.float32)
         a[:k, dims] = 1.0
         inits.append((f"lift{k}", a))
@@ -114,7 +118,7 @@ def _restart_inits(task, configuration, skill: str | None, T: int, cfg: TrajOptC
     if cfg.restarts != "auto" or task.name != "CutRearrange" or configuration is None:
         return inits
     # Reference: init_v % 3 == 1 (the cut dough, whose next skill moves a piece with the gripper).
-    tools = task.skill(skill).tools if skill else tuple(t.name for t in task.actuated_tools)
+    tools = skill_tools(task, skill)
     if not str(configuration.stage).startswith("cut->") or "gripper" not in tools:
         return inits
     gx = task.action_slices()["gripper"].start  # gripper x dim
