@@ -1,0 +1,108 @@
+"""Where a skill leaves the dough, against where its goal wants it.
+
+``python -m diffskill_ros.evaluation.placement DATA [DATA ...] [--skill S] [--at start|end]
+[--axis x|y|z] [--json]``: for the demos of each dataset directory, the dough's centroid along one
+world axis (metres) at the first or last frame, against the goal's centroid. Printed per dataset:
+n, the two means, the median |difference|, and the least-squares slope and correlation of the
+dough's position on the goal's. A skill that places the dough where its goal says has slope ~1;
+a policy that ignores the goal has slope ~0 (docs/RESULTS.md, session 35: LiftSpread's spatula
+policies put the dough at one x whatever the goal, their demos at slope 0.98).
+
+``--at start`` on policy chains (``generate --after-policy``) measures the *policy* that ran
+before them: their first frame is where that policy left the dough. ``--at end`` on a skill's own
+demos measures the demos.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from diffskill_ros.data.trajectory import read_trajectory
+
+AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def placement_stats(directory: str | Path, skill: str | None = None, at: str = "end",
+                    axis: str = "x") -> dict:
+    """Centroid statistics of one dataset directory's demos (those with particles).
+
+    Args:
+        directory: a dataset directory (``*.npz`` trajectories).
+        skill: only demos of this skill (None: all).
+        at: 'start' (first frame) or 'end' (last frame).
+        axis: world axis, 'x', 'y' or 'z'.
+
+    Returns:
+        dict with n, dough_mean and goal_mean (m), median_abs_diff (m), slope and corr (NaN below
+        two demos or without spread in the goals), and per-demo (config_index, dough, goal) rows.
+
+    Raises:
+        ValueError: unknown ``at`` / ``axis``, or no demo with particles matched.
+    """
+    if at not in ("start", "end"):
+        raise ValueError(f"at must be 'start' or 'end', not {at!r}")
+    if axis not in AXES:
+        raise ValueError(f"axis must be one of {sorted(AXES)}, not {axis!r}")
+    k, frame = AXES[axis], (0 if at == "start" else -1)
+    rows = []
+    for path in sorted(Path(directory).glob("*.npz")):
+        traj = read_trajectory(path)
+        if (skill is not None and traj.meta.skill != skill) or traj.particles is None \
+                or traj.goal_particles is None:
+            continue
+        rows.append((traj.meta.config_index, float(traj.particles[frame][:, k].mean()),
+                     float(traj.goal_particles[:, k].mean())))
+    if not rows:
+        raise ValueError(f"{directory}: no demos with particles" + (f" of skill {skill!r}" if skill else ""))
+    dough = np.array([r[1] for r in rows])
+    goal = np.array([r[2] for r in rows])
+    slope = corr = float("nan")
+    if len(rows) >= 2 and goal.std() > 0:
+        slope = float(np.polyfit(goal, dough, 1)[0])
+        if dough.std() > 0:
+            corr = float(np.corrcoef(dough, goal)[0, 1])
+    return {"directory": str(directory), "skill": skill, "at": at, "axis": axis, "n": len(rows),
+            "dough_mean": float(dough.mean()), "goal_mean": float(goal.mean()),
+            "median_abs_diff": float(np.median(np.abs(dough - goal))), "slope": slope, "corr": corr,
+            "rows": rows}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m diffskill_ros.evaluation.placement",
+                                description="Where a skill leaves the dough against its goal: centroid "
+                                            "means, median |difference|, slope and correlation on the "
+                                            "goal's position, per dataset directory.")
+    p.add_argument("data", nargs="+", help="dataset directories")
+    p.add_argument("--skill", default=None, help="only this skill's demos (default all)")
+    p.add_argument("--at", choices=("start", "end"), default="end",
+                   help="first frame (policy chains: where the policy before them left the dough) "
+                        "or last frame (default end)")
+    p.add_argument("--axis", choices=sorted(AXES), default="x", help="world axis (default x)")
+    p.add_argument("--json", action="store_true", help="one JSON line per directory, no table")
+    args = p.parse_args(argv)
+    try:
+        stats = [placement_stats(d, args.skill, args.at, args.axis) for d in args.data]
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        for s in stats:
+            print(json.dumps({k: v for k, v in s.items() if k != "rows"}))
+        return 0
+    print(f"dough centroid {args.axis} at the {args.at} against the goal's (m)")
+    print("| data | n | dough mean | goal mean | median abs diff | slope | corr |")
+    print("|---|---|---|---|---|---|---|")
+    for s in stats:
+        print(f"| {s['directory']} | {s['n']} | {s['dough_mean']:.3f} | {s['goal_mean']:.3f} | "
+              f"{s['median_abs_diff']:.3f} | {s['slope']:.2f} | {s['corr']:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

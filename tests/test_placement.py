@@ -1,0 +1,51 @@
+"""evaluation.placement: the dough's centroid after a skill against its goal's (slope, correlation)."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from diffskill_ros.data.synthetic import make_synthetic_trajectory
+from diffskill_ros.data.trajectory import trajectory_filename, write_trajectory
+from diffskill_ros.evaluation.placement import main, placement_stats
+
+
+def _write(directory, goal_x, end_x, start_x, skill="spatula"):
+    """Synthetic demos whose goal / last / first frame centroids sit at the given x (m)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    for i, (g, e, s) in enumerate(zip(goal_x, end_x, start_x)):
+        t = make_synthetic_trajectory(("rolling_pin", "spatula"), skill, i, T=4, seed=0, particles=True)
+        parts = t.particles.copy()
+        parts[0, :, 0] += s - parts[0, :, 0].mean()
+        parts[-1, :, 0] += e - parts[-1, :, 0].mean()
+        goal = t.goal_particles.copy()
+        goal[:, 0] += g - goal[:, 0].mean()
+        write_trajectory(directory / trajectory_filename("train", i, skill),
+                         dataclasses.replace(t, particles=parts, goal_particles=goal))
+
+
+def test_a_skill_that_tracks_its_goal_has_slope_one_and_one_that_ignores_it_slope_zero(tmp_path):
+    goal = np.array([0.25, 0.28, 0.31, 0.35])
+    _write(tmp_path / "d", goal, goal + 0.01, np.full(4, 0.26))
+    end = placement_stats(tmp_path / "d", at="end")
+    assert end["n"] == 4 and end["slope"] == pytest.approx(1.0, abs=1e-4)
+    assert end["corr"] == pytest.approx(1.0, abs=1e-4)
+    assert end["median_abs_diff"] == pytest.approx(0.01, abs=1e-5)
+    assert end["goal_mean"] == pytest.approx(goal.mean(), abs=1e-5)
+    start = placement_stats(tmp_path / "d", at="start")
+    assert start["slope"] == pytest.approx(0.0, abs=1e-4) and np.isnan(start["corr"])
+    assert start["dough_mean"] == pytest.approx(0.26, abs=1e-5)
+
+
+def test_skill_filter_bad_arguments_and_the_cli(tmp_path, capsys):
+    _write(tmp_path / "d", [0.3, 0.32], [0.2, 0.4], [0.3, 0.3])
+    with pytest.raises(ValueError, match="no demos"):
+        placement_stats(tmp_path / "d", skill="rolling_pin")
+    with pytest.raises(ValueError, match="axis"):
+        placement_stats(tmp_path / "d", axis="w")
+    assert main([str(tmp_path / "d"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out.strip())
+    assert doc["n"] == 2 and doc["slope"] == pytest.approx(10.0, rel=1e-3)
+    assert main([str(tmp_path / "empty_dir_that_is_missing")]) == 2
+    assert "no demos" in capsys.readouterr().err
