@@ -175,7 +175,7 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
     """
     import torch
 
-    from diffskill_ros.evaluation.episode import EpisodeRunner, Episode, check_reused_plan, score_frames
+    from diffskill_ros.evaluation.episode import EpisodeRunner, Episode, check_reused_plan, goal_centroid, score_frames
     from diffskill_ros.evaluation.config import PLANNING_METHODS
     from diffskill_ros.evaluation.report import plan_figure, write_run, write_video
     from diffskill_ros.losses import success
@@ -217,7 +217,7 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
             frames, plan, subgoals, goal, wall = ros.run_episode(cfg, i)
             ni, final = score_frames(task, conf, frames, cfg)
             ep = Episode(i, conf.stage, cfg.method, plan, subgoals, goal, frames, ni, final, success(task, final),
-                         wall, {"through_ros": True})
+                         wall, {"through_ros": True}, goal_centroid=goal_centroid(conf))
         else:
             if runner is None:
                 from diffskill_ros.sim.env import DoughEnv

@@ -119,6 +119,15 @@ def test_episodes_resume_and_ranges_merge(tiny_models, tmp_path):
     assert json.loads(row1.read_text())["row"]["index"] == 1
     after = second["episodes"][0]["ni_after_skill"]  # each of the plan's 2 skills, then the end (settled)
     assert len(after) == 3 and after[-1] == second["episodes"][0]["normalized_improvement"]
+    # where each skill left the dough (evaluation.placement), and where the goal wants it
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import make_configuration
+    conf = make_configuration(load_task("LiftSpread"), "test", 1, 0, profile="tiny")
+    row = second["episodes"][0]
+    assert row["goal_centroid"] == pytest.approx(np.asarray(conf.goal_particles, dtype=np.float64).mean(0).tolist())
+    cents = np.array(row["centroid_after_skill"])
+    assert cents.shape == (3, 3) and np.isfinite(cents).all()
+    assert not np.allclose(cents[0], np.asarray(conf.init_particles).mean(0), atol=1e-9)  # frames of the episode, not its start
     logs.clear()
     both = run_evaluation(tiny_config(tiny_models, tmp_path, configs=2, **quiet), log=logs.append)
     assert [e["index"] for e in both["episodes"]] == [0, 1] and both["n"] == 2

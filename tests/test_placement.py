@@ -49,3 +49,16 @@ def test_skill_filter_bad_arguments_and_the_cli(tmp_path, capsys):
     assert doc["n"] == 2 and doc["slope"] == pytest.approx(10.0, rel=1e-3)
     assert main([str(tmp_path / "empty_dir_that_is_missing")]) == 2
     assert "no demos" in capsys.readouterr().err
+
+
+def test_an_evaluate_json_is_measured_where_its_first_skill_ended(tmp_path):
+    eps = [{"index": i, "centroid_after_skill": [[0.2 + 0.5 * g, 0.1, 0.5], [g, 0.1, 0.5]],
+            "goal_centroid": [g, 0.08, 0.5]} for i, g in enumerate((0.26, 0.30, 0.34))]
+    eps.append({"index": 3, "normalized_improvement": 0.5})  # a row from before centroids: skipped
+    path = tmp_path / "LiftSpread_diffskill.json"
+    path.write_text(json.dumps({"episodes": eps}))
+    first = placement_stats(path)
+    assert first["n"] == 3 and first["slope"] == pytest.approx(0.5) and first["corr"] == pytest.approx(1.0)
+    assert placement_stats(path, after_skill=1)["median_abs_diff"] == pytest.approx(0.0)
+    with pytest.raises(ValueError, match="no episodes with centroids"):
+        placement_stats(path, after_skill=5)

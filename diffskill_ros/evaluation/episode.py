@@ -29,6 +29,7 @@ class Episode:
         ni: frame index -> normalized improvement at that frame.
         final_ni: normalized improvement at the end; success: final_ni >= threshold.
         wall_s: episode wall time, seconds; extra: method-specific figures.
+        goal_centroid: (3,) the goal particles' centroid, m (simulator frame), or None.
     """
 
     index: int
@@ -43,6 +44,20 @@ class Episode:
     success: bool
     wall_s: float
     extra: dict[str, Any] = field(default_factory=dict)
+    goal_centroid: tuple[float, float, float] | None = None
+
+    def _skill_end_frames(self) -> list[int]:
+        """Frame indices where each skill ends (the frame before its tool reset), then the last."""
+        ends = [i - 1 for i in range(1, len(self.frames)) if self.frames[i].kind == "reset_tools"]
+        if not ends or ends[-1] != len(self.frames) - 1:
+            ends.append(len(self.frames) - 1)
+        return ends
+
+    def skill_end_centroids(self) -> list[list[float]]:
+        """The dough's centroid (x, y, z), m, where each skill ends, then at the end (as :meth:`skill_end_ni`):
+        with ``goal_centroid`` it says where a skill put the dough, not only how well (evaluation.placement)."""
+        return [[float(v) for v in np.asarray(self.frames[k].particles, dtype=np.float64).mean(0)]
+                for k in self._skill_end_frames()]
 
     def skill_end_ni(self) -> list[float]:
         """Normalized improvement where each skill ends (the frame before its tool reset), then at the end."""
@@ -57,7 +72,14 @@ class Episode:
         return {"index": self.index, "stage": self.stage, "method": self.method, "normalized_improvement": self.final_ni,
                 "success": self.success, "steps": sum(f.kind in ("act", "zero") for f in self.frames),
                 "plan": self.plan, "ni_curve": {str(k): v for k, v in sorted(self.ni.items())},
-                "ni_after_skill": self.skill_end_ni(), "wall_s": self.wall_s, **self.extra}
+                "ni_after_skill": self.skill_end_ni(), "centroid_after_skill": self.skill_end_centroids(),
+                "goal_centroid": None if self.goal_centroid is None else [float(v) for v in self.goal_centroid],
+                "wall_s": self.wall_s, **self.extra}
+
+
+def goal_centroid(configuration) -> tuple[float, float, float]:
+    """(3,) centroid of a configuration's goal particles, m."""
+    return tuple(float(v) for v in np.asarray(configuration.goal_particles, dtype=np.float64).mean(0))
 
 
 def ni_frames(frames: list[Frame], every: int) -> list[int]:
@@ -198,7 +220,8 @@ class EpisodeRunner:
                      "policy_ms_per_step": float(np.median(trace.inference_ms)) if trace.inference_ms else None}
         ni, final = score_frames(self.task, configuration, frames, cfg)
         return Episode(configuration.index, configuration.stage, m, plan, subgoals, goal, frames, ni, final,
-                       success(self.task, final), time.perf_counter() - t0, extra)
+                       success(self.task, final), time.perf_counter() - t0, extra,
+                       goal_centroid=goal_centroid(configuration))
 
     def _bc(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[np.ndarray, float]:
         a, done = self.models.act_bc(obs, goal)

@@ -10,7 +10,9 @@ policies put the dough at one x whatever the goal, their demos at slope 0.98).
 
 ``--at start`` on policy chains (``generate --after-policy``) measures the *policy* that ran
 before them: their first frame is where that policy left the dough. ``--at end`` on a skill's own
-demos measures the demos.
+demos measures the demos. An ``evaluate`` JSON (``<out>/<task>_<method>.json``) in place of a
+directory measures its episodes where skill ``--after-skill`` (0 = the first) ended, from the
+rows' ``centroid_after_skill`` and ``goal_centroid`` (episodes run before session 35 lack them).
 """
 
 from __future__ import annotations
@@ -28,15 +30,27 @@ from diffskill_ros.data.trajectory import read_trajectory
 AXES = {"x": 0, "y": 1, "z": 2}
 
 
+def _evaluation_rows(path: Path, k: int, after_skill: int) -> list[tuple[int, float, float]]:
+    """(config index, dough, goal) along axis k from an evaluate JSON's episodes."""
+    from diffskill_ros.evaluation.compare import load_run
+    rows = []
+    for ep in load_run(path)["episodes"]:
+        cents, goal = ep.get("centroid_after_skill"), ep.get("goal_centroid")
+        if cents and goal and after_skill < len(cents):
+            rows.append((int(ep["index"]), float(cents[after_skill][k]), float(goal[k])))
+    return rows
+
+
 def placement_stats(directory: str | Path, skill: str | None = None, at: str = "end",
-                    axis: str = "x") -> dict:
+                    axis: str = "x", after_skill: int = 0) -> dict:
     """Centroid statistics of one dataset directory's demos (those with particles).
 
     Args:
-        directory: a dataset directory (``*.npz`` trajectories).
-        skill: only demos of this skill (None: all).
-        at: 'start' (first frame) or 'end' (last frame).
+        directory: a dataset directory (``*.npz`` trajectories), or an ``evaluate`` JSON file.
+        skill: only demos of this skill (None: all); datasets only.
+        at: 'start' (first frame) or 'end' (last frame); datasets only.
         axis: world axis, 'x', 'y' or 'z'.
+        after_skill: evaluate JSON only: where this skill of the plan (0 = the first) ended.
 
     Returns:
         dict with n, dough_mean and goal_mean (m), median_abs_diff (m), slope and corr (NaN below
@@ -51,7 +65,10 @@ def placement_stats(directory: str | Path, skill: str | None = None, at: str = "
         raise ValueError(f"axis must be one of {sorted(AXES)}, not {axis!r}")
     k, frame = AXES[axis], (0 if at == "start" else -1)
     rows = []
-    for path in sorted(Path(directory).glob("*.npz")):
+    src = Path(directory)
+    if src.suffix == ".json":
+        rows = _evaluation_rows(src, k, after_skill)
+    for path in sorted(src.glob("*.npz")) if src.is_dir() else []:
         traj = read_trajectory(path)
         if (skill is not None and traj.meta.skill != skill) or traj.particles is None \
                 or traj.goal_particles is None:
@@ -59,7 +76,8 @@ def placement_stats(directory: str | Path, skill: str | None = None, at: str = "
         rows.append((traj.meta.config_index, float(traj.particles[frame][:, k].mean()),
                      float(traj.goal_particles[:, k].mean())))
     if not rows:
-        raise ValueError(f"{directory}: no demos with particles" + (f" of skill {skill!r}" if skill else ""))
+        what = "episodes with centroids" if src.suffix == ".json" else "demos with particles"
+        raise ValueError(f"{directory}: no {what}" + (f" of skill {skill!r}" if skill and src.is_dir() else ""))
     dough = np.array([r[1] for r in rows])
     goal = np.array([r[2] for r in rows])
     slope = corr = float("nan")
@@ -78,16 +96,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 description="Where a skill leaves the dough against its goal: centroid "
                                             "means, median |difference|, slope and correlation on the "
                                             "goal's position, per dataset directory.")
-    p.add_argument("data", nargs="+", help="dataset directories")
+    p.add_argument("data", nargs="+", help="dataset directories or evaluate JSON files")
     p.add_argument("--skill", default=None, help="only this skill's demos (default all)")
     p.add_argument("--at", choices=("start", "end"), default="end",
                    help="first frame (policy chains: where the policy before them left the dough) "
                         "or last frame (default end)")
     p.add_argument("--axis", choices=sorted(AXES), default="x", help="world axis (default x)")
+    p.add_argument("--after-skill", type=int, default=0,
+                   help="evaluate JSONs: where this skill of the plan ended (0 = the first; default 0)")
     p.add_argument("--json", action="store_true", help="one JSON line per directory, no table")
     args = p.parse_args(argv)
     try:
-        stats = [placement_stats(d, args.skill, args.at, args.axis) for d in args.data]
+        stats = [placement_stats(d, args.skill, args.at, args.axis, args.after_skill) for d in args.data]
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
