@@ -112,8 +112,13 @@ def test_services(sim, module_probe):
 
 def test_introspection_lists_and_echoes_the_sim(sim):
     run = lambda *a: subprocess.run(python_cmd("-m", *a), capture_output=True, text=True, timeout=60)
-    out = run("diffskill_ros.topic", "list")
-    missing = set(CONTRACT_TOPICS) - set(out.stdout.splitlines())
+    # `topic list` has no daemon: it answers once discovery has been quiet for a moment, which on a
+    # loaded 2-core CI machine can be before every endpoint arrived; a fresh call then sees them all
+    for _ in range(3):
+        out = run("diffskill_ros.topic", "list")
+        missing = set(CONTRACT_TOPICS) - set(out.stdout.splitlines())
+        if not missing:
+            break
     assert not missing, out.stdout
     out = run("diffskill_ros.topic", "echo", "/camera/camera/color/camera_info", "--once", "--timeout", "45")
     assert "distortion_model: plumb_bob" in out.stdout and f"width: {W}" in out.stdout, out.stdout + out.stderr
