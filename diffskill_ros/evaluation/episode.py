@@ -46,12 +46,14 @@ class Episode:
     extra: dict[str, Any] = field(default_factory=dict)
     goal_centroid: tuple[float, float, float] | None = None
 
+    def _reset_ends(self) -> list[int]:
+        """Frame indices where each skill ends: the frame before its tool reset."""
+        return [i - 1 for i in range(1, len(self.frames)) if self.frames[i].kind == "reset_tools"]
+
     def _skill_end_frames(self) -> list[int]:
-        """Frame indices where each skill ends (the frame before its tool reset), then the last."""
-        ends = [i - 1 for i in range(1, len(self.frames)) if self.frames[i].kind == "reset_tools"]
-        if not ends or ends[-1] != len(self.frames) - 1:
-            ends.append(len(self.frames) - 1)
-        return ends
+        """:meth:`_reset_ends`, then the last frame unless a reset ends the episode."""
+        ends, last = self._reset_ends(), len(self.frames) - 1
+        return ends if ends and ends[-1] == last else ends + [last]
 
     def skill_end_centroids(self) -> list[list[float]]:
         """The dough's centroid (x, y, z), m, where each skill ends, then at the end (as :meth:`skill_end_ni`):
@@ -61,7 +63,7 @@ class Episode:
 
     def skill_end_ni(self) -> list[float]:
         """Normalized improvement where each skill ends (the frame before its tool reset), then at the end."""
-        ends = [i - 1 for i in range(1, len(self.frames)) if self.frames[i].kind == "reset_tools"]
+        ends = self._reset_ends()
         out = [self.ni[k] for k in ends if k in self.ni]
         if not ends or ends[-1] != len(self.frames) - 1:
             out.append(self.final_ni)
