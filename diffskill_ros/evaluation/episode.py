@@ -46,13 +46,11 @@ class Episode:
     extra: dict[str, Any] = field(default_factory=dict)
     goal_centroid: tuple[float, float, float] | None = None
 
-    def _reset_ends(self) -> list[int]:
-        """Frame indices where each skill ends: the frame before its tool reset."""
-        return [i - 1 for i in range(1, len(self.frames)) if self.frames[i].kind == "reset_tools"]
-
     def _skill_end_frames(self) -> list[int]:
-        """:meth:`_reset_ends`, then the last frame unless a reset ends the episode."""
-        ends, last = self._reset_ends(), len(self.frames) - 1
+        """Frame indices where each skill ends (the frame before its tool reset), then the last frame
+        unless a reset ends the episode."""
+        ends = [i - 1 for i in range(1, len(self.frames)) if self.frames[i].kind == "reset_tools"]
+        last = len(self.frames) - 1
         return ends if ends and ends[-1] == last else ends + [last]
 
     def skill_end_centroids(self) -> list[list[float]]:
@@ -63,11 +61,7 @@ class Episode:
 
     def skill_end_ni(self) -> list[float]:
         """Normalized improvement where each skill ends (the frame before its tool reset), then at the end."""
-        ends = self._reset_ends()
-        out = [self.ni[k] for k in ends if k in self.ni]
-        if not ends or ends[-1] != len(self.frames) - 1:
-            out.append(self.final_ni)
-        return out
+        return [self.ni[k] for k in self._skill_end_frames()[:-1] if k in self.ni] + [self.final_ni]
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready per-configuration row."""

@@ -41,6 +41,18 @@ def _evaluation_rows(path: Path, k: int, after_skill: int) -> list[tuple[int, fl
     return rows
 
 
+def _dataset_rows(directory: Path, skill: str | None, frame: int, k: int) -> list[tuple[int, float, float]]:
+    """(config index, dough, goal) along axis k from a dataset's demos with particles."""
+    rows = []
+    for path in sorted(directory.glob("*.npz")):
+        traj = read_trajectory(path)
+        if (skill is None or traj.meta.skill == skill) and traj.particles is not None \
+                and traj.goal_particles is not None:
+            rows.append((traj.meta.config_index, float(traj.particles[frame][:, k].mean()),
+                         float(traj.goal_particles[:, k].mean())))
+    return rows
+
+
 def placement_stats(directory: str | Path, skill: str | None = None, at: str = "end",
                     axis: str = "x", after_skill: int = 0) -> dict:
     """Centroid statistics of one dataset directory's demos (those with particles).
@@ -64,20 +76,14 @@ def placement_stats(directory: str | Path, skill: str | None = None, at: str = "
     if axis not in AXES:
         raise ValueError(f"axis must be one of {sorted(AXES)}, not {axis!r}")
     k, frame = AXES[axis], (0 if at == "start" else -1)
-    rows = []
     src = Path(directory)
     if src.suffix == ".json":
-        rows = _evaluation_rows(src, k, after_skill)
-    for path in sorted(src.glob("*.npz")) if src.is_dir() else []:
-        traj = read_trajectory(path)
-        if (skill is not None and traj.meta.skill != skill) or traj.particles is None \
-                or traj.goal_particles is None:
-            continue
-        rows.append((traj.meta.config_index, float(traj.particles[frame][:, k].mean()),
-                     float(traj.goal_particles[:, k].mean())))
+        rows, missing = _evaluation_rows(src, k, after_skill), "episodes with centroids"
+    else:
+        rows = _dataset_rows(src, skill, frame, k)
+        missing = "demos with particles" + (f" of skill {skill!r}" if skill else "")
     if not rows:
-        what = "episodes with centroids" if src.suffix == ".json" else "demos with particles"
-        raise ValueError(f"{directory}: no {what}" + (f" of skill {skill!r}" if skill and src.is_dir() else ""))
+        raise ValueError(f"{directory}: no {missing}")
     dough = np.array([r[1] for r in rows])
     goal = np.array([r[2] for r in rows])
     slope = corr = float("nan")
