@@ -204,3 +204,31 @@ def test_dataset_keeps_one_skill_per_initial_stage(tmp_path):
         DemoDataset.load(tmp_path, skill_by_stage={"uncutt": TOOLS[0]})
     with pytest.raises(ValueError, match="names skills"):
         DemoDataset.load(tmp_path, skill_by_stage={"uncut": "knife"})
+
+
+def test_datasets_aggregate_in_order_and_read_a_shared_file_once(tmp_path):
+    """Several directories load as one dataset (DAgger's aggregate): in the order given, names
+    prefixed by their directory, a file an earlier directory holds (same SHA-256) read once, the
+    digest of the manifests in order; a missing directory is a clear error."""
+    import shutil
+    a, b, c = tmp_path / "round1", tmp_path / "round2", tmp_path / "copy"
+    make_synthetic_dataset(a, n_traj=3, T=4, tools=TOOLS, seed=0, image_size=16)
+    make_synthetic_dataset(b, n_traj=2, T=5, tools=TOOLS, seed=1, image_size=16)
+    shutil.copytree(a, c)
+    da, db = DemoDataset.load(a), DemoDataset.load(b)
+    ds = DemoDataset.load([a, b])
+    assert ds.n_traj == da.n_traj + db.n_traj == 10
+    assert ds.files == [f"round1/{n}" for n in da.files] + [f"round2/{n}" for n in db.files]
+    np.testing.assert_array_equal(ds.rgb, np.concatenate([da.rgb, db.rgb]))
+    np.testing.assert_array_equal(ds.actions, np.concatenate([da.actions, db.actions]))
+    np.testing.assert_array_equal(ds.horizon, np.concatenate([da.horizon, db.horizon]))
+    assert ds.manifest_digest not in (da.manifest_digest, db.manifest_digest)
+    assert DemoDataset.load([b, a]).manifest_digest != ds.manifest_digest
+    assert DemoDataset.load([a]).manifest_digest == da.manifest_digest and DemoDataset.load([a]).files == da.files
+    again = DemoDataset.load([a, c, b])  # the copy adds nothing
+    assert again.n_traj == 10 and again.files[:6] == ds.files[:6]
+    assert DemoDataset.load([a, b], max_trajectories=7).n_traj == 7
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        DemoDataset.load([a, tmp_path / "nowhere"])
+    with pytest.raises(ValueError, match="no dataset directory"):
+        DemoDataset.load([])

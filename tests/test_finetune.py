@@ -103,3 +103,18 @@ def test_bad_inputs_fail_clearly(base, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["--help"])
     assert e.value.code == 0 and "DAgger" in capsys.readouterr().out
+
+
+def test_the_cli_aggregates_several_rounds_of_demos(base, tmp_path, capsys):
+    """``--data A B``: DAgger's aggregate, every round's demos in one fine-tune, recorded in the run."""
+    make_synthetic_dataset(tmp_path / "round2", n_traj=6, T=5, seed=7)
+    out = tmp_path / "ft"
+    assert main(["--init", str(base / "run"), "--data", str(base / "new"), str(tmp_path / "round2"), "--out", str(out),
+                 "--tools", "rolling_pin", "--epochs", "1", "--no-progress"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    one = finetune_policies(base / "new", tmp_path / "one", FinetuneConfig(init=str(base / "run"), tools=("rolling_pin",),
+                                                                          epochs=1, progress=False))
+    assert printed["finetune/n_train"] + printed["finetune/n_val"] == one["finetune/n_train"] + one["finetune/n_val"] + 6
+    hist = json.loads((out / "checkpoint.json").read_text())["extra"]["finetunes"][-1]
+    assert hist["data"] == [str(base / "new"), str(tmp_path / "round2")]
+    assert hist["data_manifest_sha256"] != one["finetune/data_manifest_sha256"]

@@ -8,10 +8,11 @@ are zero and flagged by ``is_transition``).
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -144,13 +145,17 @@ class DemoDataset:
         return idx if traj is None else np.intersect1d(idx, traj)
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, val_fraction: float = 0.1, split_seed: int = 42,
-             max_trajectories: int | None = None, skill_by_stage: Mapping[str, str] | None = None
-             ) -> "DemoDataset":
+    def load(cls, directory: str | os.PathLike | Sequence[str | os.PathLike], val_fraction: float = 0.1,
+             split_seed: int = 42, max_trajectories: int | None = None,
+             skill_by_stage: Mapping[str, str] | None = None) -> "DemoDataset":
         """Load every trajectory the manifest lists (each checked against its SHA-256).
 
         Args:
-            directory: dataset directory with ``manifest.json``.
+            directory: dataset directory with ``manifest.json``, or several (DAgger's aggregate:
+                e.g. the policy chains of several rounds), read in the order given. A file that
+                an earlier directory already holds (the same SHA-256) is read once. With several
+                directories ``files`` are ``'<directory name>/<file>'`` and ``manifest_digest``
+                is the SHA-256 of the manifests' digests in order.
             val_fraction: held-out fraction of trajectories (per tool).
             split_seed: seed of the split.
             max_trajectories: load only the first n files (sorted by name), for quick runs.
@@ -163,23 +168,34 @@ class DemoDataset:
             CorruptTrajectoryError: a listed file is corrupt (names the file).
             ValueError: empty dataset, or files disagree on task / tools / action layout / image size.
         """
-        d = Path(directory)
-        if not Manifest.path_in(d).exists():
-            raise FileNotFoundError(f"{d}: no {Manifest.path_in(d).name}; not a dataset directory")
-        manifest = Manifest.load(d)
-        names = sorted(manifest.trajectories)[:max_trajectories]
-        if not names:
-            raise ValueError(f"{d}: the manifest lists no trajectories")
-        trajs = [read_trajectory(d / n, expected_sha256=manifest.trajectories[n].sha256) for n in names]
+        dirs = [Path(directory)] if isinstance(directory, (str, os.PathLike)) else [Path(x) for x in directory]
+        if not dirs:
+            raise ValueError("no dataset directory given")
+        listed, digests, seen = [], [], set()  # (name as reported, path, sha256); earlier directories' SHA-256
+        for d in dirs:
+            if not Manifest.path_in(d).exists():
+                raise FileNotFoundError(f"{d}: no {Manifest.path_in(d).name}; not a dataset directory")
+            manifest = Manifest.load(d)
+            if not manifest.trajectories:
+                raise ValueError(f"{d}: the manifest lists no trajectories")
+            digests.append(manifest.digest())
+            shas = {n: e.sha256 for n, e in sorted(manifest.trajectories.items())}
+            listed += [(n if len(dirs) == 1 else f"{d.name}/{n}", d / n, sha) for n, sha in shas.items() if sha not in seen]
+            seen.update(shas.values())
+        listed = listed[:max_trajectories]
+        where = str(dirs[0]) if len(dirs) == 1 else " + ".join(map(str, dirs))
+        names, paths = [n for n, _, _ in listed], [q for _, q, _ in listed]
+        trajs = [read_trajectory(q, expected_sha256=sha) for _, q, sha in listed]
         if skill_by_stage:
-            names, trajs = _keep_by_stage(d, names, trajs, dict(skill_by_stage))
+            keep = _kept_by_stage(where, trajs, dict(skill_by_stage))
+            names, paths, trajs = ([x[i] for i in keep] for x in (names, paths, trajs))
         first = trajs[0].meta
-        for n, tr in zip(names, trajs):
+        for q, tr in zip(paths, trajs):
             m = tr.meta
             if (m.task, m.action_tools, dict(m.action_slices)) != (first.task, first.action_tools, dict(first.action_slices)):
-                raise ValueError(f"{d / n}: task/tools/action layout differ from {names[0]}")
+                raise ValueError(f"{q}: task/tools/action layout differ from {paths[0]}")
             if tr.rgb.shape[1:] != trajs[0].rgb.shape[1:]:
-                raise ValueError(f"{d / n}: image size {tr.rgb.shape[1:3]} differs from {trajs[0].rgb.shape[1:3]}")
+                raise ValueError(f"{q}: image size {tr.rgb.shape[1:3]} differs from {trajs[0].rgb.shape[1:3]}")
         horizon = np.array([tr.horizon for tr in trajs], np.int64)
         start = np.concatenate([[0], np.cumsum(horizon + 1)[:-1]]).astype(np.int64)
         A = trajs[0].actions.shape[1]
@@ -201,25 +217,26 @@ class DemoDataset:
             tool_id=tool_id, metas=[tr.meta for tr in trajs], files=names,
             action_tools=tuple(first.action_tools),
             action_slices={k: (int(v[0]), int(v[1])) for k, v in first.action_slices.items()},
-            task=first.task, manifest_digest=manifest.digest(),
+            task=first.task,
+            manifest_digest=digests[0] if len(dirs) == 1 else hashlib.sha256("\n".join(digests).encode()).hexdigest(),
             particles=[tr.particles for tr in trajs], goal_particles=[tr.goal_particles for tr in trajs])
         ds.train_idx, ds.val_idx = split_by_trajectory(tool_id, val_fraction, split_seed)
         return ds
 
 
-def _keep_by_stage(d: Path, names: list[str], trajs: list, skill_by_stage: dict[str, str]) -> tuple[list, list]:
-    """The (names, trajectories) that ``skill_by_stage`` keeps (see :meth:`DemoDataset.load`)."""
+def _kept_by_stage(where: str, trajs: list, skill_by_stage: dict[str, str]) -> list[int]:
+    """Indices of the trajectories that ``skill_by_stage`` keeps (see :meth:`DemoDataset.load`)."""
     from diffskill_ros.tasks.generators import initial_stage  # the stage string's one owner
     init = [initial_stage(str(tr.meta.extra.get("stage", ""))) for tr in trajs]
     unknown = set(skill_by_stage) - set(init)
     if unknown:
-        raise ValueError(f"{d}: skill_by_stage names stages {sorted(unknown)} that no demo starts at; "
+        raise ValueError(f"{where}: skill_by_stage names stages {sorted(unknown)} that no demo starts at; "
                          f"demos start at {sorted(set(init))}")
     skills = {tr.meta.skill for tr in trajs}
     if set(skill_by_stage.values()) - skills:
-        raise ValueError(f"{d}: skill_by_stage names skills {sorted(set(skill_by_stage.values()) - skills)}; "
+        raise ValueError(f"{where}: skill_by_stage names skills {sorted(set(skill_by_stage.values()) - skills)}; "
                          f"the demos are of {sorted(skills)}")
     keep = [i for i, (st, tr) in enumerate(zip(init, trajs)) if skill_by_stage.get(st, tr.meta.skill) == tr.meta.skill]
     if not keep:
-        raise ValueError(f"{d}: skill_by_stage keeps no trajectory")
-    return [names[i] for i in keep], [trajs[i] for i in keep]
+        raise ValueError(f"{where}: skill_by_stage keeps no trajectory")
+    return keep

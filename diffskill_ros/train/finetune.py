@@ -35,7 +35,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -119,8 +119,12 @@ def _copy_starting_files(init: Path, run: Path) -> None:
             os.replace(tmp, run / name)
 
 
-def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: FinetuneConfig) -> dict[str, Any]:
+def finetune_policies(data_dir: str | os.PathLike | Sequence[str | os.PathLike], run_dir: str | os.PathLike,
+                      cfg: FinetuneConfig) -> dict[str, Any]:
     """Fine-tune ``cfg.init``'s policies of ``cfg.tools`` on the demos in ``data_dir``; write ``run_dir``.
+
+    ``data_dir`` may be several dataset directories, aggregated as DAgger does (e.g. the policy
+    chains of every round so far; :meth:`DemoDataset.load`).
 
     Returns:
         The run's metrics (also ``run_dir/metrics.json``): the starting models' ones, less the
@@ -156,7 +160,9 @@ def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, c
     unknown = [t for t in cfg.tools if t not in names]
     if unknown:
         raise ValueError(f"unknown tools {unknown}; the models' tools: {names}")
-    ds = DemoDataset.load(data_dir, cfg.val_fraction, cfg.split_seed)
+    dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
+    ds = DemoDataset.load(dirs, cfg.val_fraction, cfg.split_seed)
+    data_dir = " + ".join(map(str, dirs))  # for messages
     if (ds.task, tuple(ds.action_tools)) != (mc.task, tuple(mc.action_tools)) or \
             tuple(tuple(ds.action_slices[t]) for t in ds.action_tools) != tuple(tuple(s) for s in mc.action_slices):
         raise ValueError(f"{data_dir}: task {ds.task!r} with tools {list(ds.action_tools)} is not the models' "
@@ -258,7 +264,7 @@ def finetune_policies(data_dir: str | os.PathLike, run_dir: str | os.PathLike, c
                     "finetune/data_manifest_sha256": ds.manifest_digest})
     extra = {k: v for k, v in info.get("extra", {}).items() if k not in ("exported_from", "float16_parts")}
     history = list(extra.get("finetunes", []))
-    history.append({"init": str(init), "init_weights": info.get("weights", {}), "data": str(data_dir),
+    history.append({"init": str(init), "init_weights": info.get("weights", {}), "data": str(dirs[0]) if len(dirs) == 1 else [str(d) for d in dirs],
                     "data_manifest_sha256": ds.manifest_digest, "config": dataclasses.asdict(cfg),
                     "tools": [names[k] for k in tools]})
     extra.update({"finetunes": history, "metrics": metrics})
@@ -280,7 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "policies and BC as they are (the plans do not change). Each policy member keeps its best "
                     "epoch on the held-out new demos, the starting weights included.")
     p.add_argument("--init", required=True, metavar="MODELS", help="run directory or bundle to start from (read only)")
-    p.add_argument("--data", required=True, help="dataset directory of the new demos (same task and tools)")
+    p.add_argument("--data", required=True, nargs="+", metavar="DATA",
+                   help="dataset directory of the new demos (same task and tools); several are aggregated "
+                        "(DAgger: e.g. every round's policy chains)")
     p.add_argument("--out", required=True, help="run directory to write (not --init)")
     p.add_argument("--tools", nargs="+", default=(), help="tools whose policies to train (default: every tool with demos)")
     p.add_argument("--epochs", type=int, default=d.epochs, help=f"epochs (default {d.epochs})")
