@@ -266,6 +266,30 @@ def test_policy_ensemble_retrains_skills_on_a_run_and_bc_keeps_its_count(tiny_ru
         TrainConfig(policy_ensemble=0)
 
 
+def test_skills_retrained_with_other_policy_strides_keep_the_vae_and_drop_a_stale_bc(tiny_run, tmp_path):
+    """Strides shape the skill policies and BC, not the VAE: a skills continuation loads and keeps
+    the stored VAE, stops listing the BC trained on the old architecture; 'bc' then keeps the strides."""
+    import shutil
+    root, cfg, _ = tiny_run
+    run = tmp_path / "strides"
+    shutil.copytree(root / "run", run)
+    vae_sha = json.loads((run / "checkpoint.json").read_text())["weights"]["vae"]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("diffskill_ros.train.skills_stage.cache_latents", _pca_latents)
+        train_run(root / "data", run, dataclasses.replace(cfg, stage="skills", policy_strides=(2, 2, 1, 1)))
+    doc = json.loads((run / "checkpoint.json").read_text())
+    assert doc["config"]["policy"]["conv_strides"] == [2, 2, 1, 1]
+    assert set(doc["weights"]) == {"vae", "skills"} and doc["weights"]["vae"] == vae_sha
+    from diffskill_ros.models.policy import policy_members
+    convs = [m for m in policy_members(load_skill_models(run, parts=("vae", "skills")).policies[0])[0].encoder
+             if isinstance(m, torch.nn.Conv2d)]
+    assert [c.stride for c in convs] == [(2, 2), (2, 2), (1, 1), (1, 1)]
+    train_run(root / "data", run, dataclasses.replace(cfg, stage="bc"))  # default strides on the command line
+    doc = json.loads((run / "checkpoint.json").read_text())
+    assert doc["config"]["policy"]["conv_strides"] == [2, 2, 1, 1] and set(doc["weights"]) == {"vae", "skills", "bc"}
+    load_skill_models(run, parts=("vae", "skills", "bc"))
+
+
 @pytest.mark.parametrize("extra", [{}, {"n_mined_neg": 8, "mined_steps": 3, "feas_after_reset_p": 0.5,
                                     "n_cross_tool_neg": 8, "policy_shift": 2}],
                          ids=["reference", "mined+after_reset+cross_tool+shift"])

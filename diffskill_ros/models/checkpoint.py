@@ -113,10 +113,11 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
         old = _read_json(meta_path)
         old_cfg = old.get("config")
         if old.get("dataset_manifest_sha256") == manifest_digest and isinstance(old_cfg, dict):
-            (old_rest, old_m), (new_rest, new_m) = _split_ensemble(old_cfg), _split_ensemble(to_dict(models.config))
-            if old_rest == new_rest:
-                # another member count changes the skill policies' shapes only, not the VAE's or BC's
-                weights = {k: v for k, v in old.get("weights", {}).items() if old_m == new_m or k != "skills"}
+            # a part stays listed while what shapes it is unchanged (e.g. skills retrained as
+            # another member count or policy architecture keep the VAE)
+            new_cfg = to_dict(models.config)
+            weights = {k: v for k, v in old.get("weights", {}).items()
+                       if k in _PART_SHAPE and _part_shape(old_cfg, k) == _part_shape(new_cfg, k)}
     for part in parts:
         if part not in PARTS:
             raise ValueError(f"unknown part {part!r}; parts: {list(PARTS)}")
@@ -130,11 +131,19 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
     return meta_path
 
 
-def _split_ensemble(config: dict[str, Any]) -> tuple[dict[str, Any], int]:
-    """(a model config without ``policy_ensemble``, its member count); configs stored before the
-    field existed had one member."""
-    rest = dict(config)
-    return rest, rest.pop("policy_ensemble", 1)
+# The config fields that shape each part's weights (the VAE's KL weight is a training setting).
+_PART_SHAPE = {"vae": ("task", "vae"),
+               "skills": ("task", "action_tools", "action_slices", "head", "policy", "policy_ensemble"),
+               "bc": ("task", "action_tools", "action_slices", "policy")}
+
+
+def _part_shape(config: dict[str, Any], part: str) -> dict[str, Any]:
+    """The fields of a stored model config that shape ``part``; configs stored before
+    ``policy_ensemble`` existed had one member."""
+    out = {k: config.get(k, 1 if k == "policy_ensemble" else None) for k in _PART_SHAPE[part]}
+    if isinstance(out.get("vae"), dict):
+        out["vae"] = {k: v for k, v in out["vae"].items() if k != "beta"}
+    return out
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from diffskill_ros.config import from_dict
 from diffskill_ros.data.dataset import DemoDataset
 from diffskill_ros.models.checkpoint import (CHECKPOINT_JSON, CheckpointError, load_skill_models, read_checkpoint_info,
                                              save_checkpoint)
@@ -79,12 +80,16 @@ def _stored_vae_beta(run: Path) -> float | None:
         return None
 
 
-def _stored_policy_ensemble(run: Path) -> int:
-    """The skill policies' member count in the run's checkpoint.json (1 if it names none)."""
+def _with_stored_skill_shapes(run: Path, mcfg: SkillModelsConfig) -> SkillModelsConfig:
+    """``mcfg`` with the head and policy architecture and the member count of the run's
+    checkpoint.json (``mcfg``'s own where it names none or does not parse): what only the skills
+    stage shapes, so a continuation loads the stored VAE whatever the skills are retrained as,
+    and a 'bc' continuation keeps the skills it has."""
     try:
-        return int(read_checkpoint_info(run)["config"].get("policy_ensemble", 1))
+        stored = from_dict(SkillModelsConfig, read_checkpoint_info(run)["config"])
     except (KeyError, TypeError, ValueError, AttributeError):
-        return 1
+        return mcfg
+    return dataclasses.replace(mcfg, head=stored.head, policy=stored.policy, policy_ensemble=stored.policy_ensemble)
 
 
 def _stage_configs(run: Path) -> dict[str, Any]:
@@ -122,9 +127,9 @@ def train_run(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: Trai
         if beta is not None:
             mcfg = dataclasses.replace(mcfg, vae=dataclasses.replace(mcfg.vae, beta=beta))
         parts = ("vae",) if "skills" in stages else ()
-        # The member count only shapes the skills stage: retraining skills may change it (the
-        # VAE is loaded under the stored count), a 'bc' continuation keeps the stored one.
-        stored = dataclasses.replace(mcfg, policy_ensemble=_stored_policy_ensemble(run))
+        # Head and policy shapes and the member count only shape the skills stage: retraining
+        # skills may change them (the VAE is loaded under the stored ones), 'bc' keeps them.
+        stored = _with_stored_skill_shapes(run, mcfg)
         models = load_skill_models(run, parts=parts, expected_manifest_digest=ds.manifest_digest,
                                    expected_config=stored)
         if "skills" in stages and stored != mcfg:
