@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from diffskill_ros.evaluation.config import METHOD_NOTES, METHODS, EvalConfig
-from diffskill_ros.planning.config import RERANK_AUTO, ExecutorConfig, PlannerConfig
+from diffskill_ros.planning.config import LAST_SUBGOALS, RERANK_AUTO, ExecutorConfig, PlannerConfig
 
 
 def _rerank(text: str) -> int:
@@ -75,8 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--reward-scale", type=float, default=p.reward_scale,
                     help=f"planner reward weight: r_bar = exp(scale * min(R, 0)) ({p.reward_scale:g}, the reference); "
                          f"higher trades the subgoals' feasibility for reaching the goal")
-    ap.add_argument("--last-subgoal", default=p.last_subgoal, choices=("decoded", "goal"),
-                    help="the last skill's goal image: its decoded subgoal (the reference) or the goal image itself")
+    ap.add_argument("--last-subgoal", default=p.last_subgoal, choices=LAST_SUBGOALS,
+                    help="the last skill's goal image: its decoded subgoal (the reference), the goal image itself, "
+                         "or the goal through the VAE (goal_decoded)")
     ap.add_argument("--planner-autograd", action="store_true",
                     help="planner gradients by autograd over the whole batch instead of the fused chunked kernel "
                          "(same loss; slower on CPU)")

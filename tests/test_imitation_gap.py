@@ -47,6 +47,13 @@ def test_replaying_each_demo_closes_the_gap_and_chain_starts_are_rebuilt(demos_a
         assert r.policy_ni == pytest.approx(r.demo_ni, abs=1e-6), r
         own = read_trajectory(data / r.file).meta.normalized_improvement
         assert np.isfinite(r.demo_ni) and r.demo_ni == pytest.approx(own, abs=0.05)
+        # where the dough is: the replay ends where the demo did; start and goal are the demo's
+        tr = read_trajectory(data / r.file)
+        np.testing.assert_allclose(r.policy_centroid, r.demo_centroid, atol=1e-5)
+        np.testing.assert_allclose(r.demo_centroid, tr.particles[-1].mean(0), atol=1e-6)
+        np.testing.assert_allclose(r.start_centroid, tr.particles[0].mean(0), atol=1e-5)
+        np.testing.assert_allclose(r.goal_centroid, tr.goal_particles.mean(0), atol=1e-6)
+        assert len(r.goal_centroid) == 3
 
 
 def test_cli_runs_the_trained_policies_and_writes_json_and_plot(demos_and_run, tmp_path, capsys):

@@ -330,6 +330,13 @@ def test_last_subgoal_goal_hands_the_last_skill_the_goal_image_itself():
         plan_goal_images(models, lat, (rgb_goal[:32], depth_goal), PlannerConfig(last_subgoal="goal"))
     with pytest.raises(ValueError, match="last_subgoal"):
         PlannerConfig(last_subgoal="final")
+    # 'goal_decoded': the goal through the VAE, the earlier subgoals as planned
+    rgb, depth = plan_goal_images(models, lat, (rgb_goal, depth_goal), PlannerConfig(last_subgoal="goal_decoded"))
+    rec = subgoal_images(models, models.encode(models.observation(rgb_goal, depth_goal)[None]))
+    np.testing.assert_array_equal(rgb[0], dec[0][0])
+    np.testing.assert_array_equal(rgb[1], rec[0][0])
+    np.testing.assert_array_equal(depth[1], rec[1][0])
+    assert not np.array_equal(rgb[1], dec[0][1]) and not np.array_equal(rgb[1], rgb_goal)
 
 
 def test_data_latent_prior_searches_where_the_data_is():

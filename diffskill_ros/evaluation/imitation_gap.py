@@ -43,6 +43,9 @@ class GapRow:
         policy_steps: policy steps taken (the demo's horizon unless the done head stopped it).
         start_error_m: max |particle - the demo's first frame| of the rebuilt start, metres.
         ni_curve: the policy's NI every 5 steps.
+        start_centroid, demo_centroid, policy_centroid, goal_centroid: (x, y, z) dough centroid
+            in metres at the start, at the demo's end, at the policy's end, and the goal's (where
+            each leaves the dough: ``evaluation.placement`` reads them).
     """
 
     file: str
@@ -54,6 +57,10 @@ class GapRow:
     policy_steps: int
     start_error_m: float
     ni_curve: tuple[float, ...]
+    start_centroid: tuple[float, ...] = ()
+    demo_centroid: tuple[float, ...] = ()
+    policy_centroid: tuple[float, ...] = ()
+    goal_centroid: tuple[float, ...] = ()
 
 
 def run_split(run_dir: Path, metas: dict[str, Any]) -> dict[str, str] | None:
@@ -144,6 +151,7 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
     observe = lambda rgb, depth: models.observation(rgb, depth)[None]  # noqa: E731
     ni = lambda e: float((e[0] - e[-1]) / e[0]) if e[0] > 0 else float("nan")  # noqa: E731
     run_policy = models_policy(models)
+    centroid = lambda x: tuple(float(v) for v in np.asarray(x, np.float64).mean(0))  # noqa: E731
     rows: list[GapRow] = []
     for n in tqdm(chosen, desc="imitation gap", disable=not progress):
         tr = read_trajectory(data_dir / n)
@@ -169,7 +177,8 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
         pol = pol.numpy()
         rows.append(GapRow(n, m.skill, str(m.extra.get("stage", "")), None if split is None else split.get(n),
                            ni(demo.numpy()), ni(pol), int(sum(c.kind == "act" for c in trace.commands)), err,
-                           tuple(ni(pol[:i + 1]) for i in range(0, len(pol), 5))))
+                           tuple(ni(pol[:i + 1]) for i in range(0, len(pol), 5)),
+                           centroid(start), centroid(tr.particles[-1]), centroid(acted[-1]), centroid(conf.goal_particles)))
     return rows
 
 

@@ -14,6 +14,8 @@ OBJECTIVES = ("product", "log", "auto")
 PLANNER_JSON = "planner.json"
 #: where the planner's seeds and ball live ('auto': the run directory's ``planner.json``).
 LATENT_PRIORS = ("standard", "data", "auto")
+#: what a plan's last skill is given as its goal image (``PlannerConfig.last_subgoal``).
+LAST_SUBGOALS = ("decoded", "goal", "goal_decoded")
 #: ``PlannerConfig.rerank`` 'auto': the run directory's ``planner.json``, else 0.
 RERANK_AUTO = -1
 #: the settings ``planner.json`` may name, with their valid values there (rerank: an int >= 0).
@@ -82,7 +84,11 @@ class PlannerConfig:
             entry points' default): the models' ``planner.json``, else 0.
         last_subgoal: what the plan's last skill is given as its goal image: 'decoded' (the
             reference: G(z_H), like every other subgoal) or 'goal' (the goal image itself; z_H is
-            optimised toward the goal anyway, and G(z_H) is a blurred copy of it). See
+            optimised toward the goal anyway, and G(z_H) is a blurred copy of it) or
+            'goal_decoded' (G(E(goal)): the goal through the VAE, as blurred as the subgoals the
+            policies were trained toward but where the goal is; the optimised G(z_H) places the
+            dough 1.9 px = 2.5 cm from the goal's column, median, on LiftSpread's test
+            configurations, G(E(goal)) 0.75 px; docs/RESULTS.md, session 36). See
             :func:`~diffskill_ros.planning.search.plan_goal_images`.
         latent_prior: where seeds and ball live. 'standard' (the reference): z ~ N(0, I) and
             ||z||^2 <= M. 'data': in the training images' latent distribution, the models'
@@ -124,8 +130,8 @@ class PlannerConfig:
             raise ValueError(f"need lr > 0, max_sq_norm > 0, feasibility_floor >= 0, reward_scale >= 0; got {self}")
         if self.dtype not in ("float32", "bfloat16", "auto"):
             raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'auto', got {self.dtype!r}")
-        if self.last_subgoal not in ("decoded", "goal"):
-            raise ValueError(f"last_subgoal must be 'decoded' or 'goal', got {self.last_subgoal!r}")
+        if self.last_subgoal not in LAST_SUBGOALS:
+            raise ValueError(f"last_subgoal must be one of {LAST_SUBGOALS}, got {self.last_subgoal!r}")
         if self.rerank < RERANK_AUTO:
             raise ValueError(f"rerank must be >= 0 (or {RERANK_AUTO}, auto), got {self.rerank}")
         if self.objective not in OBJECTIVES:

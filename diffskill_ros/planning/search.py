@@ -345,7 +345,8 @@ def subgoal_images(models, latents: torch.Tensor) -> tuple[np.ndarray, np.ndarra
 def plan_goal_images(models, latents: torch.Tensor, goal: tuple[np.ndarray, np.ndarray],
                      cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
     """The goal image of each of a plan's skills: its decoded subgoals (:func:`subgoal_images`),
-    the last replaced by the goal image itself when ``cfg.last_subgoal == 'goal'``.
+    the last replaced by the goal image itself when ``cfg.last_subgoal == 'goal'``, by the goal's
+    VAE reconstruction G(E(goal)) when it is 'goal_decoded'.
 
     Args:
         models: the planning models.
@@ -358,11 +359,13 @@ def plan_goal_images(models, latents: torch.Tensor, goal: tuple[np.ndarray, np.n
         policy is given, in process and through ROS alike.
     """
     rgb, depth = subgoal_images(models, latents)
-    if cfg.last_subgoal == "goal":
+    if cfg.last_subgoal in ("goal", "goal_decoded"):
         g_rgb, g_depth = np.asarray(goal[0], np.uint8), np.asarray(goal[1], np.float32)
         if g_rgb.shape != rgb.shape[1:] or g_depth.shape != depth.shape[1:]:
             raise ValueError(f"goal images {g_rgb.shape} / {g_depth.shape} do not match the subgoals "
                              f"{rgb.shape[1:]} / {depth.shape[1:]}")
+        if cfg.last_subgoal == "goal_decoded":
+            (g_rgb,), (g_depth,) = subgoal_images(models, models.encode(models.observation(g_rgb, g_depth)[None]))
         rgb, depth = rgb.copy(), depth.copy()
         rgb[-1], depth[-1] = g_rgb, g_depth
     return rgb, depth
