@@ -62,3 +62,22 @@ def test_an_evaluate_json_is_measured_where_its_first_skill_ended(tmp_path):
     assert placement_stats(path, after_skill=1)["median_abs_diff"] == pytest.approx(0.0)
     with pytest.raises(ValueError, match="no episodes with centroids"):
         placement_stats(path, after_skill=5)
+
+
+def test_imitation_gap_rows_measure_the_policy_from_each_demo_start(tmp_path):
+    """An imitation_gap JSON: --at start reads the rebuilt starts, --at end where the policy left the dough."""
+    goal = [0.25, 0.30, 0.35]
+    rows = [{"skill": "rolling_pin", "start_centroid": [0.2, 0.1, 0.5], "policy_centroid": [g, 0.1, 0.5],
+             "demo_centroid": [g, 0.1, 0.5], "goal_centroid": [g, 0.1, 0.5]} for g in goal]
+    rows.append({"skill": "spatula", "start_centroid": [0.6, 0.1, 0.5], "policy_centroid": [0.3, 0.1, 0.5],
+                 "goal_centroid": [0.3, 0.1, 0.5]})
+    rows.append({"skill": "rolling_pin", "demo_ni": 0.5})  # a row from before centroids: skipped
+    f = tmp_path / "imitation_gap.json"
+    f.write_text(json.dumps({"data": "d", "models": "m", "summary": [], "rows": rows}))
+    end = placement_stats(f, skill="rolling_pin", at="end")
+    assert end["n"] == 3 and end["slope"] == pytest.approx(1.0) and end["median_abs_diff"] == pytest.approx(0.0)
+    start = placement_stats(f, skill="rolling_pin", at="start")
+    assert start["slope"] == pytest.approx(0.0, abs=1e-9) and start["dough_mean"] == pytest.approx(0.2)
+    assert placement_stats(f, at="start")["n"] == 4
+    with pytest.raises(ValueError, match="imitation-gap rows with centroids of skill 'knife'"):
+        placement_stats(f, skill="knife")

@@ -13,6 +13,9 @@ before them: their first frame is where that policy left the dough. ``--at end``
 demos measures the demos. An ``evaluate`` JSON (``<out>/<task>_<method>.json``) in place of a
 directory measures its episodes where skill ``--after-skill`` (0 = the first) ended, from the
 rows' ``centroid_after_skill`` and ``goal_centroid`` (episodes run before session 35 lack them).
+An ``evaluation.imitation_gap`` JSON measures each policy run from its demo's start toward the
+demo's goal: ``--at start`` the start, ``--at end`` where the policy left the dough (the demos'
+own ends: the dataset itself, ``--at end``; rows before session 36 lack centroids).
 """
 
 from __future__ import annotations
@@ -41,6 +44,13 @@ def _evaluation_rows(path: Path, k: int, after_skill: int) -> list[tuple[int, fl
     return rows
 
 
+def _imitation_gap_rows(doc: dict, skill: str | None, at: str, k: int) -> list[tuple[int, float, float]]:
+    """(row number, dough, goal) along axis k from an imitation_gap JSON's rows."""
+    key = "start_centroid" if at == "start" else "policy_centroid"
+    return [(i, float(r[key][k]), float(r["goal_centroid"][k])) for i, r in enumerate(doc["rows"])
+            if (skill is None or r.get("skill") == skill) and r.get(key) and r.get("goal_centroid")]
+
+
 def _dataset_rows(directory: Path, skill: str | None, frame: int, k: int) -> list[tuple[int, float, float]]:
     """(config index, dough, goal) along axis k from a dataset's demos with particles."""
     rows = []
@@ -58,9 +68,11 @@ def placement_stats(directory: str | Path, skill: str | None = None, at: str = "
     """Centroid statistics of one dataset directory's demos (those with particles).
 
     Args:
-        directory: a dataset directory (``*.npz`` trajectories), or an ``evaluate`` JSON file.
-        skill: only demos of this skill (None: all); datasets only.
-        at: 'start' (first frame) or 'end' (last frame); datasets only.
+        directory: a dataset directory (``*.npz`` trajectories), an ``evaluate`` JSON file, or an
+            ``evaluation.imitation_gap`` JSON file.
+        skill: only demos (imitation-gap rows) of this skill (None: all); not evaluate JSONs.
+        at: 'start' (first frame) or 'end' (last frame; imitation gap: the policy's end); not
+            evaluate JSONs.
         axis: world axis, 'x', 'y' or 'z'.
         after_skill: evaluate JSON only: where this skill of the plan (0 = the first) ended.
 
@@ -77,7 +89,11 @@ def placement_stats(directory: str | Path, skill: str | None = None, at: str = "
         raise ValueError(f"axis must be one of {sorted(AXES)}, not {axis!r}")
     k, frame = AXES[axis], (0 if at == "start" else -1)
     src = Path(directory)
-    if src.suffix == ".json":
+    doc = json.loads(src.read_text()) if src.suffix == ".json" else None
+    if isinstance(doc, dict) and "rows" in doc and "episodes" not in doc:
+        rows = _imitation_gap_rows(doc, skill, at, k)
+        missing = "imitation-gap rows with centroids" + (f" of skill {skill!r}" if skill else "")
+    elif doc is not None:
         rows, missing = _evaluation_rows(src, k, after_skill), "episodes with centroids"
     else:
         rows = _dataset_rows(src, skill, frame, k)
@@ -102,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 description="Where a skill leaves the dough against its goal: centroid "
                                             "means, median |difference|, slope and correlation on the "
                                             "goal's position, per dataset directory.")
-    p.add_argument("data", nargs="+", help="dataset directories or evaluate JSON files")
+    p.add_argument("data", nargs="+", help="dataset directories, evaluate JSONs or imitation_gap JSONs")
     p.add_argument("--skill", default=None, help="only this skill's demos (default all)")
     p.add_argument("--at", choices=("start", "end"), default="end",
                    help="first frame (policy chains: where the policy before them left the dough) "
