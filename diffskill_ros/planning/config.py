@@ -88,7 +88,8 @@ class PlannerConfig:
             'goal_decoded' (G(E(goal)): the goal through the VAE, as blurred as the subgoals the
             policies were trained toward but where the goal is; the optimised G(z_H) places the
             dough 1.9 px = 2.5 cm from the goal's column, median, on LiftSpread's test
-            configurations, G(E(goal)) 0.75 px; docs/RESULTS.md, session 36). See
+            configurations, G(E(goal)) 0.75 px; yet the pin did worse toward it, -0.022 NI
+            paired; docs/RESULTS.md, session 36). See
             :func:`~diffskill_ros.planning.search.plan_goal_images`.
         latent_prior: where seeds and ball live. 'standard' (the reference): z ~ N(0, I) and
             ||z||^2 <= M. 'data': in the training images' latent distribution, the models'
