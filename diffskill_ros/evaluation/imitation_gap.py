@@ -63,13 +63,23 @@ class GapRow:
     goal_centroid: tuple[float, ...] = ()
 
 
-def run_split(run_dir: Path, metas: dict[str, Any]) -> dict[str, str] | None:
+def run_split(run_dir: Path, metas: dict[str, Any], manifest_digest: str | None = None) -> dict[str, str] | None:
     """{file: 'train' | 'val'} as the run's skills stage split the dataset of ``metas`` ({file:
-    TrajectoryMeta} of every manifest entry, in file order); None if that cannot be rebuilt."""
+    TrajectoryMeta} of every manifest entry, in file order); None if that cannot be rebuilt,
+    or if ``manifest_digest`` (the dataset's) is not the one the run was trained on or is one a
+    fine-tune of it trained on (``train.finetune``)."""
     from diffskill_ros.data.dataset import split_by_trajectory, tool_groups
     from diffskill_ros.models.checkpoint import read_checkpoint_info
 
-    cfg = read_checkpoint_info(run_dir).get("extra", {}).get("train_config_by_stage", {}).get("skills")
+    info = read_checkpoint_info(run_dir)
+    if manifest_digest is not None:
+        if info.get("dataset_manifest_sha256") != manifest_digest:
+            return None  # another dataset: its demos are neither the run's training nor its held-out ones
+        tuned = {d for f in info.get("extra", {}).get("finetunes", [])
+                 for d in f.get("data_manifest_sha256s", [f.get("data_manifest_sha256")])}
+        if manifest_digest in tuned:
+            return None  # a fine-tune trained on it under its own split
+    cfg = info.get("extra", {}).get("train_config_by_stage", {}).get("skills")
     if not cfg or cfg.get("skill_by_stage") or cfg.get("max_trajectories") is not None:
         return None  # a filtered dataset: its indices are not the manifest's
     names = list(metas)
@@ -136,9 +146,10 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
     unknown = sorted(set(wanted) - set(tools))
     if unknown:
         raise ValueError(f"{run_dir} has policies for {list(tools)}, not {unknown}")
-    names = sorted(Manifest.load(data_dir).trajectories)
+    manifest = Manifest.load(data_dir)
+    names = sorted(manifest.trajectories)
     metas = {n: read_meta(data_dir / n) for n in names}  # metadata only; a demo is read in full when run
-    split = run_split(run_dir, metas)
+    split = run_split(run_dir, metas, manifest.digest())
     if demos:
         missing = sorted(set(demos) - set(names))
         if missing:
