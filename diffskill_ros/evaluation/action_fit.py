@@ -57,15 +57,10 @@ def action_fit(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] 
     import torch
 
     from diffskill_ros.data.dataset import DemoDataset
-    from diffskill_ros.evaluation.imitation_gap import run_split
-    from diffskill_ros.models.checkpoint import load_skill_models
+    from diffskill_ros.evaluation.imitation_gap import load_policies, run_split
 
-    models = load_skill_models(run_dir)
+    models, wanted = load_policies(run_dir, skills)
     tools = tuple(models.config.action_tools)
-    wanted = tuple(skills) if skills else tools
-    unknown = sorted(set(wanted) - set(tools))
-    if unknown:
-        raise ValueError(f"{run_dir} has policies for {list(tools)}, not {unknown}")
     ds = DemoDataset.load(data_dir, val_fraction=0.0)
     split = run_split(Path(run_dir), dict(zip(ds.files, ds.metas)), ds.manifest_digest) or {}
     out: list[dict[str, Any]] = []

@@ -87,6 +87,22 @@ def run_split(run_dir: Path, metas: dict[str, Any], manifest_digest: str | None 
     return {**{names[i]: "train" for i in train}, **{names[i]: "val" for i in val}}
 
 
+def load_policies(run_dir: str | Path, skills: Sequence[str] | None = None) -> tuple[Any, tuple[str, ...]]:
+    """(the run's models, the skills to measure: ``skills``, or every tool the run has a policy for).
+
+    Raises:
+        CheckpointError: the run does not load. ValueError: a skill the run has no policy for.
+    """
+    from diffskill_ros.models.checkpoint import load_skill_models
+    models = load_skill_models(run_dir)
+    tools = tuple(models.config.action_tools)
+    wanted = tuple(skills) if skills else tools
+    unknown = sorted(set(wanted) - set(tools))
+    if unknown:
+        raise ValueError(f"{run_dir} has policies for {list(tools)}, not {unknown}")
+    return models, wanted
+
+
 def demo_start(env, data_dir: Path, name: str, tr) -> Any:
     """The configuration the demo ``tr`` (file ``name``) started from; a chain demo's
     (``<split>_<index>_<skill>-after-<earlier>.npz``) is rebuilt by replaying the earlier demo, a
@@ -134,18 +150,13 @@ def measure(data_dir: str | Path, run_dir: str | Path, skills: Sequence[str] | N
     from diffskill_ros.data.trajectory import read_meta, read_trajectory
     from diffskill_ros.generate.jobs import get_env
     from diffskill_ros.losses import ShapeMetric
-    from diffskill_ros.models.checkpoint import load_skill_models
     from diffskill_ros.planning.config import ExecutorConfig
     from diffskill_ros.planning.execute import SkillExecutor, execute_plan, models_policy
     from diffskill_ros.trajopt.optimizer import settle
 
     data_dir, run_dir = Path(data_dir), Path(run_dir)
-    models = load_skill_models(run_dir)
+    models, wanted = load_policies(run_dir, skills)
     tools = tuple(models.config.action_tools)
-    wanted = tuple(skills) if skills else tools
-    unknown = sorted(set(wanted) - set(tools))
-    if unknown:
-        raise ValueError(f"{run_dir} has policies for {list(tools)}, not {unknown}")
     manifest = Manifest.load(data_dir)
     names = sorted(manifest.trajectories)
     metas = {n: read_meta(data_dir / n) for n in names}  # metadata only; a demo is read in full when run
