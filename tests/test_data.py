@@ -228,6 +228,8 @@ def test_datasets_aggregate_in_order_and_read_a_shared_file_once(tmp_path):
     again = DemoDataset.load([a, c, b])  # the copy adds nothing
     assert again.n_traj == 10 and again.files[:6] == ds.files[:6]
     assert DemoDataset.load([a, b], max_trajectories=7).n_traj == 7
+    with pytest.raises(ValueError, match="no trajectories to load"):
+        DemoDataset.load(a, max_trajectories=0)
     with pytest.raises(FileNotFoundError, match="nowhere"):
         DemoDataset.load([a, tmp_path / "nowhere"])
     with pytest.raises(ValueError, match="no dataset directory"):

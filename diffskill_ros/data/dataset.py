@@ -184,6 +184,8 @@ class DemoDataset:
             seen.update(shas.values())
         listed = listed[:max_trajectories]
         where = str(dirs[0]) if len(dirs) == 1 else " + ".join(map(str, dirs))
+        if not listed:
+            raise ValueError(f"{where}: no trajectories to load (max_trajectories {max_trajectories})")
         names, paths = [n for n, _, _ in listed], [q for _, q, _ in listed]
         trajs = [read_trajectory(q, expected_sha256=sha) for _, q, sha in listed]
         if skill_by_stage:
