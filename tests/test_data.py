@@ -223,6 +223,7 @@ def test_datasets_aggregate_in_order_and_read_a_shared_file_once(tmp_path):
     np.testing.assert_array_equal(ds.actions, np.concatenate([da.actions, db.actions]))
     np.testing.assert_array_equal(ds.horizon, np.concatenate([da.horizon, db.horizon]))
     assert ds.manifest_digest not in (da.manifest_digest, db.manifest_digest)
+    assert ds.manifest_digests == (da.manifest_digest, db.manifest_digest) and da.manifest_digests == (da.manifest_digest,)
     assert DemoDataset.load([b, a]).manifest_digest != ds.manifest_digest
     assert DemoDataset.load([a]).manifest_digest == da.manifest_digest and DemoDataset.load([a]).files == da.files
     again = DemoDataset.load([a, c, b])  # the copy adds nothing

@@ -118,3 +118,4 @@ def test_the_cli_aggregates_several_rounds_of_demos(base, tmp_path, capsys):
     hist = json.loads((out / "checkpoint.json").read_text())["extra"]["finetunes"][-1]
     assert hist["data"] == [str(base / "new"), str(tmp_path / "round2")]
     assert hist["data_manifest_sha256"] != one["finetune/data_manifest_sha256"]
+    assert hist["data_manifest_sha256s"][0] == one["finetune/data_manifest_sha256"] and len(hist["data_manifest_sha256s"]) == 2

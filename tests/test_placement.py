@@ -81,3 +81,9 @@ def test_imitation_gap_rows_measure_the_policy_from_each_demo_start(tmp_path):
     assert placement_stats(f, at="start")["n"] == 4
     with pytest.raises(ValueError, match="imitation-gap rows with centroids of skill 'knife'"):
         placement_stats(f, skill="knife")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json: not readable as JSON"):
+        placement_stats(tmp_path / "bad.json")
+    (tmp_path / "other.json").write_text(json.dumps({"summary": []}))
+    with pytest.raises(ValueError, match="neither an evaluate run"):
+        placement_stats(tmp_path / "other.json")

@@ -79,6 +79,7 @@ class DemoDataset:
         action_slices: tool name -> (start, stop) in the action vector.
         task: task name.
         manifest_digest: SHA-256 of the manifest (identifies the data in checkpoints).
+        manifest_digests: each directory's manifest SHA-256, in load order (one for one directory).
         train_idx, val_idx: trajectory indices of the split.
         particles: per trajectory, float32 (T_i+1, N_i, 3) dough particles of its frames, metres,
             or None (files from before the generator stored them).
@@ -105,6 +106,7 @@ class DemoDataset:
     action_slices: dict[str, tuple[int, int]]
     task: str
     manifest_digest: str
+    manifest_digests: tuple[str, ...] = ()
     train_idx: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     val_idx: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     particles: list = field(default_factory=list)
@@ -221,6 +223,7 @@ class DemoDataset:
             action_slices={k: (int(v[0]), int(v[1])) for k, v in first.action_slices.items()},
             task=first.task,
             manifest_digest=digests[0] if len(dirs) == 1 else hashlib.sha256("\n".join(digests).encode()).hexdigest(),
+            manifest_digests=tuple(digests),
             particles=[tr.particles for tr in trajs], goal_particles=[tr.goal_particles for tr in trajs])
         ds.train_idx, ds.val_idx = split_by_trajectory(tool_id, val_fraction, split_seed)
         return ds

@@ -33,15 +33,25 @@ from diffskill_ros.data.trajectory import read_trajectory
 AXES = {"x": 0, "y": 1, "z": 2}
 
 
-def _evaluation_rows(path: Path, k: int, after_skill: int) -> list[tuple[int, float, float]]:
+def _evaluation_rows(doc: dict, k: int, after_skill: int) -> list[tuple[int, float, float]]:
     """(config index, dough, goal) along axis k from an evaluate JSON's episodes."""
-    from diffskill_ros.evaluation.compare import load_run
     rows = []
-    for ep in load_run(path)["episodes"]:
+    for ep in doc["episodes"]:
         cents, goal = ep.get("centroid_after_skill"), ep.get("goal_centroid")
         if cents and goal and after_skill < len(cents):
             rows.append((int(ep["index"]), float(cents[after_skill][k]), float(goal[k])))
     return rows
+
+
+def _read_json(path: Path) -> dict:
+    """An evaluate JSON (an 'episodes' list) or an imitation_gap JSON (a 'rows' list)."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not readable as JSON ({e})") from e
+    if not isinstance(doc, dict) or not any(isinstance(doc.get(k), list) for k in ("episodes", "rows")):
+        raise ValueError(f"{path}: neither an evaluate run ('episodes') nor an imitation_gap result ('rows')")
+    return doc
 
 
 def _imitation_gap_rows(doc: dict, skill: str | None, at: str, k: int) -> list[tuple[int, float, float]]:
@@ -89,12 +99,12 @@ def placement_stats(directory: str | Path, skill: str | None = None, at: str = "
         raise ValueError(f"axis must be one of {sorted(AXES)}, not {axis!r}")
     k, frame = AXES[axis], (0 if at == "start" else -1)
     src = Path(directory)
-    doc = json.loads(src.read_text()) if src.suffix == ".json" else None
-    if isinstance(doc, dict) and "rows" in doc and "episodes" not in doc:
+    doc = _read_json(src) if src.suffix == ".json" else None
+    if doc is not None and "episodes" in doc:
+        rows, missing = _evaluation_rows(doc, k, after_skill), "episodes with centroids"
+    elif doc is not None:
         rows = _imitation_gap_rows(doc, skill, at, k)
         missing = "imitation-gap rows with centroids" + (f" of skill {skill!r}" if skill else "")
-    elif doc is not None:
-        rows, missing = _evaluation_rows(src, k, after_skill), "episodes with centroids"
     else:
         rows = _dataset_rows(src, skill, frame, k)
         missing = "demos with particles" + (f" of skill {skill!r}" if skill else "")

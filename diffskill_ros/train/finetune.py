@@ -137,7 +137,6 @@ def finetune_policies(data_dir: str | os.PathLike | Sequence[str | os.PathLike],
             named tool is unknown or has no training or held-out demos in the data.
     """
     from diffskill_ros.data.dataset import DemoDataset
-    from diffskill_ros.data.manifest import Manifest
     from diffskill_ros.models.checkpoint import load_skill_models, read_checkpoint_info, save_checkpoint
     from diffskill_ros.train.logs import CSV_NAME, RunLogger
     from diffskill_ros.train.plots import plot_loss_curves
@@ -267,7 +266,7 @@ def finetune_policies(data_dir: str | os.PathLike | Sequence[str | os.PathLike],
     history = list(extra.get("finetunes", []))
     history.append({"init": str(init), "init_weights": info.get("weights", {}), "data": str(dirs[0]) if len(dirs) == 1 else [str(d) for d in dirs],
                     "data_manifest_sha256": ds.manifest_digest,
-                    "data_manifest_sha256s": [Manifest.load(d).digest() for d in dirs], "config": dataclasses.asdict(cfg),
+                    "data_manifest_sha256s": list(ds.manifest_digests), "config": dataclasses.asdict(cfg),
                     "tools": [names[k] for k in tools]})
     extra.update({"finetunes": history, "metrics": metrics})
     # The dataset digest stays the starting models': their VAE and heads were trained on it.
