@@ -208,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     ap = argparse.ArgumentParser(prog="python -m diffskill_ros.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("name", choices=sorted(BENCHES), help="what to benchmark")
-    ap.add_argument("--task", default="LiftSpread", help="task name, or 'all' (sim, trajopt)")
+    ap.add_argument("--task", default=None, help="task name, or 'all' (sim, trajopt); default LiftSpread, or for "
+                                                 "planner and policy with --models the models' own task")
     ap.add_argument("--profile", default="cpu", help="simulation profile (sim)")
     ap.add_argument("--no-compile", action="store_true", help="skip the cold/cached compile measurement (sim)")
     ap.add_argument("--repeats", type=int, default=3, help="runs of each 50-step rollout timing, the best reported; 5x as many 20-step forward runs (sim)")
@@ -228,8 +229,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads < 1:
         ap.error("--threads must be >= 1")
     from diffskill_ros.tasks import TASK_NAMES
+    if args.task is None and not (args.name in ("planner", "policy") and args.models):
+        args.task = "LiftSpread"
     args.tasks = list(TASK_NAMES) if args.task == "all" else [args.task]
-    result = BENCHES[args.name](args)
+    try:
+        result = BENCHES[args.name](args)
+    except ValueError as e:  # bad input (a task the models do not match, ...): a usage error, not a traceback
+        ap.error(str(e))
     for r in result if isinstance(result, list) else [result]:
         print(f"bench {args.name}:")
         _print_table(r)

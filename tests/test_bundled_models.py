@@ -53,3 +53,20 @@ def test_bench_planner_times_what_the_bundle_runs():
         assert r[k] == v, (k, r[k], v)
     ref = bench_planner("CutRearrange", None, n_seeds=12, iterations=2, dtype="float32")
     assert (ref["objective"], ref["latent_prior"], ref["rerank"]) == ("product", "standard", 0)
+
+
+def test_bench_takes_the_task_from_the_models_and_names_a_mismatch(capsys):
+    """``bench planner/policy --models D`` time D's own task (its horizon and tools: CutRearrange's
+    2^3 sequences, not LiftSpread's 2^2); a --task that names another task is an error, not a
+    timing reported under the wrong name."""
+    from diffskill_ros.bench import main
+    from diffskill_ros.planning import bench_planner, bench_policy
+    d = str(ROOT / "models" / "CutRearrange")
+    r = bench_planner(None, d, n_seeds=4, iterations=2, dtype="float32")
+    assert (r["task"], r["horizon"], r["sequences"]) == ("CutRearrange", 3, 8)
+    assert bench_policy(None, d, steps=2)["task"] == "CutRearrange"
+    with pytest.raises(ValueError, match="holds CutRearrange models, not LiftSpread's"):
+        bench_policy("LiftSpread", d, steps=2)
+    with pytest.raises(SystemExit) as e:
+        main(["policy", "--task", "LiftSpread", "--models", d])
+    assert e.value.code == 2 and "holds CutRearrange models" in capsys.readouterr().err

@@ -10,27 +10,39 @@ import numpy as np
 import torch
 
 
-def _models(task: str, models_dir: str | None):
+def _models(task: str | None, models_dir: str | None):
+    """(task name, models): ``models_dir``'s models and their task, or untrained heads of ``task``'s
+    layout (LiftSpread if None).
+
+    Raises:
+        ValueError: ``task`` names another task than the models were trained for (a timing of the
+            wrong horizon and tools, reported under the wrong name).
+    """
     from diffskill_ros.models import SkillModels, SkillModelsConfig, load_skill_models
     from diffskill_ros.tasks import load_task
 
     if models_dir:
-        return load_skill_models(models_dir)
-    t = load_task(task)
+        models = load_skill_models(models_dir)
+        if task is not None and task != models.config.task:
+            raise ValueError(f"{models_dir} holds {models.config.task} models, not {task}'s: "
+                             f"leave out --task or name {models.config.task}")
+        return models.config.task, models
+    t = load_task(task or "LiftSpread")
     sl = t.action_slices()
     names = tuple(x.name for x in t.actuated_tools)
     torch.manual_seed(0)
-    return SkillModels(SkillModelsConfig(t.name, names, tuple((sl[n].start, sl[n].stop) for n in names))).eval()
+    return t.name, SkillModels(SkillModelsConfig(t.name, names, tuple((sl[n].start, sl[n].stop) for n in names))).eval()
 
 
-def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_seeds: int = 1000,
+def bench_planner(task: str | None = None, models_dir: str | None = None, n_seeds: int = 1000,
                   iterations: int = 500, threads: int = 1, dtype: str = "auto", horizon: int = 0,
                   fused: bool = True) -> dict[str, Any]:
     """Wall time of one full plan (all K^H sequences, N seeds x iterations Adam steps).
 
     Args:
         task: task name (tool count and default horizon); models are untrained unless
-            ``models_dir`` is given (timing does not depend on the weights).
+            ``models_dir`` is given (timing does not depend on the weights). None: the models'
+            task, or LiftSpread without ``models_dir``.
         models_dir: a training run directory to time instead, with the planner settings its
             ``planner.json`` names (objective, latent prior, rerank), as planner_node and
             ``evaluate`` run it; without it, the reference's.
@@ -49,7 +61,7 @@ def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_see
     from diffskill_ros.tasks import load_task
 
     torch.set_num_threads(int(threads))
-    models = _models(task, models_dir)
+    task, models = _models(task, models_dir)
     H = horizon or load_task(task).num_stages
     cfg = PlannerConfig(horizon=H, n_seeds=n_seeds, iterations=iterations, dtype=dtype, fused=fused)
     if models_dir:  # what planner_node runs with this bundle
@@ -68,12 +80,13 @@ def bench_planner(task: str = "LiftSpread", models_dir: str | None = None, n_see
             "head_hidden": list(models.config.head.hidden), "target_s_per_sequence": 10.0}
 
 
-def bench_policy(task: str = "LiftSpread", models_dir: str | None = None, steps: int = 200,
+def bench_policy(task: str | None = None, models_dir: str | None = None, steps: int = 200,
                  threads: int = 1) -> dict[str, Any]:
     """Milliseconds per policy step: image normalisation + one per-tool policy forward (batch 1).
 
     Args:
-        task: task name (untrained models of its layout unless ``models_dir``).
+        task: task name (untrained models of its layout unless ``models_dir``; None: the models'
+            task, or LiftSpread).
         models_dir: a training run directory to time instead.
         steps: timed steps (after 10 warm-up steps).
         threads: torch CPU threads.
@@ -81,7 +94,7 @@ def bench_policy(task: str = "LiftSpread", models_dir: str | None = None, steps:
     from diffskill_ros.planning.execute import models_policy
 
     torch.set_num_threads(int(threads))
-    models = _models(task, models_dir)
+    task, models = _models(task, models_dir)
     policy = models_policy(models)
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)
