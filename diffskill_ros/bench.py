@@ -229,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads < 1:
         ap.error("--threads must be >= 1")
     from diffskill_ros.tasks import TASK_NAMES
-    if args.task is None and not (args.name in ("planner", "policy") and args.models):
+    if args.task is None and args.name not in ("planner", "policy"):  # those two default to their models' task
         args.task = "LiftSpread"
     args.tasks = list(TASK_NAMES) if args.task == "all" else [args.task]
     try:
