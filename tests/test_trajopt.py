@@ -237,3 +237,45 @@ def test_lift_restarts_try_lift_first_inits_and_keep_the_lowest_objective(lift):
     with pytest.raises(ValueError, match="no tool"):
         _restart_inits(task, conf, "rolling_pin", T, cfg)
     assert preset("fast", task).lift_restarts == 0  # off by default (the reference)
+
+
+def test_side_restarts_try_sideways_inits_and_keep_the_lowest_objective(lift):
+    """side_restarts n adds the skill's tools' x at -1 and +1 for the first 10, 20, ... steps; solve
+    returns the restart of lowest objective. On CutRearrange's cut dough, whose 'auto' restarts are
+    the same 10-step pair, each init appears once."""
+    from diffskill_ros.trajopt.optimizer import _restart_inits
+    task, env, conf = lift
+    T = 12
+    cfg = TrajOptConfig.fast(task, iterations=2, lr=0.25, schedule="constant", settle_steps=1, side_restarts=1)
+    inits = dict(_restart_inits(task, conf, "spatula", T, cfg))
+    x = task.action_slices()["spatula"].start + task.tool("spatula").action.names.index("x")
+    assert list(inits) == ["zeros", "spatula_x-1", "spatula_x+1"]
+    for name, val in (("spatula_x-1", -1.0), ("spatula_x+1", 1.0)):
+        assert (inits[name][:10, x] == val).all() and np.count_nonzero(inits[name]) == 10
+    res = solve(env, conf, "spatula", cfg, horizon=T)
+    assert res.iterations == 3 * cfg.iterations
+    losses = {}
+    for name, a0 in inits.items():
+        env.reset(conf)
+        settle(env, cfg.settle_steps)
+        losses[name] = optimize_actions(env, "spatula", cfg, init=a0, horizon=T).best_loss
+    assert res.restart == min(losses, key=losses.get)
+    assert res.best_loss == pytest.approx(min(losses.values()), rel=1e-6)
+    assert list(dict(_restart_inits(task, conf, "spatula", T, cfg.replace(side_restarts=2)))) == \
+        ["zeros", "spatula_x-1", "spatula_x+1", "spatula_x-1_11", "spatula_x+1_11"]
+    cr = load_task("CutRearrange")
+    cut = dataclasses.replace(make_configuration(cr, "train", 1, profile="tiny"), stage="cut->one_moved")
+    auto = dict(_restart_inits(cr, cut, "gripper", 50, TrajOptConfig.fast(cr)))
+    both = dict(_restart_inits(cr, cut, "gripper", 50, TrajOptConfig.fast(cr, side_restarts=1)))
+    assert list(both) == list(auto) == ["zeros", "gripper_x-1", "gripper_x+1"]
+    assert all(np.array_equal(auto[k], both[k]) for k in auto)
+    moved = dataclasses.replace(cut, stage="one_moved->both_moved")
+    assert list(dict(_restart_inits(cr, moved, "gripper", 50, TrajOptConfig.fast(cr)))) == ["zeros"]
+    assert list(dict(_restart_inits(cr, moved, "gripper", 50, TrajOptConfig.fast(cr, side_restarts=1)))) == \
+        ["zeros", "gripper_x-1", "gripper_x+1"]
+    for bad in (-1, 1.5, 5):
+        with pytest.raises(ValueError, match="side_restarts"):
+            TrajOptConfig(side_restarts=bad)
+    with pytest.raises(ValueError, match="no tool"):
+        _restart_inits(task, conf, "rolling_pin", T, cfg)
+    assert preset("fast", task).side_restarts == 0

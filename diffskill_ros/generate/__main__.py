@@ -33,7 +33,9 @@ def _gen_parser() -> argparse.ArgumentParser:
                    help="optimiser settings for some skills: action_hold (steps each action is held, 1 = every "
                         "step free), smooth_weight (weight of sum_t ||a_t+1 - a_t||^2, 0 = off) or lift_restarts (also "
                         "try n inits that raise the tools first, y = +1 for 10, 20, ... steps; the lowest "
-                        "objective wins), e.g. rolling_pin:action_hold=5 spatula:lift_restarts=2; part of the "
+                        "objective wins) or side_restarts (also try 2 n inits that move the tools sideways first, "
+                        "x = -1 and +1 for 10, 20, ... steps; the lowest objective wins), e.g. "
+                        "rolling_pin:action_hold=5 spatula:lift_restarts=2 gripper:side_restarts=1; part of the "
                         "dataset's config hash")
     p.add_argument("--reuse", nargs="+", default=(), metavar="DIR",
                    help="copy finished demos of the same jobs made with the same settings from these datasets "

@@ -369,7 +369,7 @@ def make_demo(job: Job, chash: str):
         extra={"preset": job.preset, "iterations": int(res.iterations), "lr": cfg.lr, "schedule": cfg.schedule,
                "subsample": cfg.subsample, "step_stride": cfg.step_stride, "optimizer_seed": cfg.seed,
                "action_hold": int(cfg.action_hold), "smooth_weight": float(cfg.smooth_weight),
-               "lift_restarts": int(cfg.lift_restarts),
+               "lift_restarts": int(cfg.lift_restarts), "side_restarts": int(cfg.side_restarts),
                "best_iteration": int(res.best_iteration), "restart": res.restart,
                "initial_loss": float(res.initial_loss), "optimizer_ni": float(res.normalized_improvement),
                "stage": conf.stage, "configuration_generator": conf.generator_version,

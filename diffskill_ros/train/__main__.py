@@ -22,7 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "stage 2 per-tool policies + feasibility + reward jointly on cached latents, and the BC "
                     "baseline. Writes safetensors checkpoints, checkpoint.json, metrics.json, log.csv, "
                     "loss_curves.png and vae_grid.png into --out.")
-    p.add_argument("--data", required=True, help="dataset directory (with manifest.json)")
+    p.add_argument("--data", required=True, nargs="+", metavar="DATA",
+                   help="dataset directory (with manifest.json); several are trained on as one (e.g. the "
+                        "stages' demos generated with different optimiser settings)")
     p.add_argument("--out", required=True, help="run directory (created; 'skills'/'bc' continue it)")
     p.add_argument("--stage", choices=STAGES, default=d.stage, help=f"what to train (default {d.stage})")
     p.add_argument("--epochs", type=int, default=None, help="epochs of every stage (overridden by the per-stage flags)")
@@ -124,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     from diffskill_ros.train.run import train_run  # heavy imports after --help
 
-    metrics = train_run(a.data, a.out, config_from_args(a))
+    metrics = train_run(a.data[0] if len(a.data) == 1 else a.data, a.out, config_from_args(a))
     print(json.dumps(metrics, indent=1, sort_keys=True))
     return 0
 

@@ -112,12 +112,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m diffskill_ros.train.feasibility_report",
                                  description="Mean feasibility of each tool's head from one demo group's starts to "
                                              "another's final and after-reset frames, by (skill, stage).")
-    ap.add_argument("--data", required=True, help="dataset directory the run was trained on")
+    ap.add_argument("--data", required=True, nargs="+", metavar="DATA",
+                    help="dataset directory (or directories) the run was trained on")
     ap.add_argument("--models", required=True, help="training run directory (or a bundle, models/<task>)")
     ap.add_argument("--json", action="store_true", help="print one JSON line instead of Markdown")
     a = ap.parse_args(argv)
     try:
-        rep = feasibility_report(a.data, a.models)
+        rep = feasibility_report(a.data[0] if len(a.data) == 1 else a.data, a.models)
     except (OSError, ValueError, CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -72,14 +72,15 @@ def main(argv: list[str] | None = None) -> int:
                                  description="Fit a run's latent prior (the training images' latent mean and std "
                                              "per dimension, latent_prior.json) for planning with "
                                              "--latent-prior data.")
-    ap.add_argument("--data", required=True, help="dataset directory the run was trained on")
+    ap.add_argument("--data", required=True, nargs="+", metavar="DATA",
+                    help="dataset directory (or directories) the run was trained on")
     ap.add_argument("--models", required=True, help="training run directory")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     a = ap.parse_args(argv)
     import torch
     torch.set_num_threads(max(1, a.threads))
     try:
-        figures = fit_for_existing_run(a.data, a.models)
+        figures = fit_for_existing_run(a.data[0] if len(a.data) == 1 else a.data, a.models)
     except (OSError, ValueError, CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import os
 import random
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -101,8 +102,12 @@ def _stage_configs(run: Path) -> dict[str, Any]:
         return {}
 
 
-def train_run(data_dir: str | os.PathLike, run_dir: str | os.PathLike, cfg: TrainConfig) -> dict[str, Any]:
+def train_run(data_dir: str | os.PathLike | Sequence[str | os.PathLike], run_dir: str | os.PathLike,
+              cfg: TrainConfig) -> dict[str, Any]:
     """Train the stages ``cfg`` asks for and write everything into ``run_dir``.
+
+    ``data_dir`` may be several dataset directories of one task, trained on as one dataset (a
+    continued run then expects the same directories: their manifests' joint digest).
 
     Stages 'skills' and 'bc' alone continue a run directory whose VAE (and config, data) match.
 

@@ -61,6 +61,12 @@ class TrajOptConfig:
             spatula pushes down and slides the dough along the floor, a local optimum the shape
             loss's gradient never leaves (5 of 6 spatula_sphere -> flat_box demos at NI 0.2-0.37;
             with a lift first 0.76-0.88, docs/RESULTS.md session 34).
+        side_restarts: n >= 1 also tries 2 n sideways initialisations: the skill's tools' ``x``
+            action at -1 and at +1 for the first 10, 20, ..., 10 n steps, the rest zeros; the
+            lowest objective wins, also over 'auto''s restarts (0 = off). n = 1 is the reference's CutRearrange
+            gripper restarts, which ``restarts='auto'`` gives the cut dough only, on any
+            configuration: from zeros the gripper of CutRearrange's second piece never reaches it
+            on 17 of 90 one_moved -> both_moved demos (NI 0.00, docs/RESULTS.md session 38).
     """
 
     iterations: int = 200
@@ -81,6 +87,7 @@ class TrajOptConfig:
     action_hold: int = 1
     smooth_weight: float = 0.0
     lift_restarts: int = 0
+    side_restarts: int = 0
 
     def __post_init__(self) -> None:
         if self.iterations < 0 or self.lr <= 0 or self.lr_final <= 0:
@@ -101,6 +108,8 @@ class TrajOptConfig:
             raise ValueError(f"smooth_weight must be >= 0, got {self.smooth_weight!r}")
         if int(self.lift_restarts) != self.lift_restarts or not 0 <= self.lift_restarts <= MAX_LIFT_RESTARTS:
             raise ValueError(f"lift_restarts must be an integer in [0, {MAX_LIFT_RESTARTS}], got {self.lift_restarts!r}")
+        if int(self.side_restarts) != self.side_restarts or not 0 <= self.side_restarts <= MAX_LIFT_RESTARTS:
+            raise ValueError(f"side_restarts must be an integer in [0, {MAX_LIFT_RESTARTS}], got {self.side_restarts!r}")
 
     def replace(self, **kw) -> "TrajOptConfig":
         """A copy with some fields changed."""
@@ -137,8 +146,9 @@ PRESETS = ("fast", "reference")
 #: Fields added after datasets were made with the optimiser, at their off values: a config hash
 #: leaves a field out at this value, so the datasets made before it existed keep their hash (and
 #: stay resumable and reusable). These are also the settings ``generate --skill-opt`` may set per skill.
-OPTIONAL_DEFAULTS: dict[str, int | float] = {"action_hold": 1, "smooth_weight": 0.0, "lift_restarts": 0}
-#: lift_restarts at most this many (the longest lift, 10 n steps, must leave steps to act in a skill).
+OPTIONAL_DEFAULTS: dict[str, int | float] = {"action_hold": 1, "smooth_weight": 0.0, "lift_restarts": 0,
+                                             "side_restarts": 0}
+#: lift_restarts (and side_restarts) at most this many (the longest lift, 10 n steps, must leave steps to act in a skill).
 MAX_LIFT_RESTARTS = 4
 #: steps each further lift-first restart holds the tools' ``y`` action at +1 (10, 20, ...).
 LIFT_STEPS = 10

@@ -87,6 +87,20 @@ def settle(env, steps: int) -> None:
         env.step(zero)
 
 
+def _tool_dims(task, skill: str | None, axis: str, option: str) -> list[int]:
+    """Action indices of the skill's tools' ``axis`` action (e.g. 'y').
+
+    Raises:
+        ValueError: no tool of the skill has that action (``option`` would do nothing).
+    """
+    tools = skill_tools(task, skill)
+    slices = task.action_slices()
+    dims = [slices[t].start + task.tool(t).action.names.index(axis) for t in tools if axis in task.tool(t).action.names]
+    if not dims:
+        raise ValueError(f"{option}: no tool of {task.name}'s skill {skill or 'all'} ({list(tools)}) has a {axis!r} action")
+    return dims
+
+
 def _lift_inits(task, skill: str | None, T: int, n: int) -> list[tuple[str, np.ndarray]]:
     """``TrajOptConfig.lift_restarts``: n initialisations with the skill's tools' ``y`` action at +1
     for the first 10, 20, ... steps (at most T - 1), the rest zeros.
@@ -94,11 +108,7 @@ def _lift_inits(task, skill: str | None, T: int, n: int) -> list[tuple[str, np.n
     Raises:
         ValueError: no tool of the skill has a ``y`` action (the option would do nothing).
     """
-    tools = skill_tools(task, skill)
-    slices = task.action_slices()
-    dims = [slices[t].start + task.tool(t).action.names.index("y") for t in tools if "y" in task.tool(t).action.names]
-    if not dims:
-        raise ValueError(f"lift_restarts: no tool of {task.name}'s skill {skill or 'all'} ({list(tools)}) has a 'y' action")
+    dims = _tool_dims(task, skill, "y", "lift_restarts")
     inits = []
     # a short horizon caps the lifts at T - 1 steps: each length once
     for k in sorted({min(LIFT_STEPS * i, T - 1) for i in range(1, n + 1)}):
@@ -108,24 +118,44 @@ def _lift_inits(task, skill: str | None, T: int, n: int) -> list[tuple[str, np.n
     return inits
 
 
+def _side_inits(task, skill: str | None, T: int, n: int) -> list[tuple[str, np.ndarray]]:
+    """``TrajOptConfig.side_restarts``: 2 n initialisations with the skill's tools' ``x`` action at
+    -1 and at +1 for the first 10, 20, ... steps (at most T - 1), the rest zeros. The 10-step pair
+    of a skill with the gripper is named as the reference's ('gripper_x-1', 'gripper_x+1').
+
+    Raises:
+        ValueError: no tool of the skill has an ``x`` action.
+    """
+    dims = _tool_dims(task, skill, "x", "side_restarts")
+    tag = "_".join(t for t in skill_tools(task, skill) if "x" in task.tool(t).action.names)
+    inits = []
+    for k in sorted({min(LIFT_STEPS * i, T - 1) for i in range(1, n + 1)}):
+        for sign, val in (("-", -1.0), ("+", 1.0)):
+            a = np.zeros((T, task.action_dim), np.float32)
+            a[:k, dims] = val
+            inits.append((f"{tag}_x{sign}1" + ("" if k == LIFT_STEPS else f"_{k}"), a))
+    return inits
+
+
 def _restart_inits(task, configuration, skill: str | None, T: int, cfg: TrajOptConfig) -> list[tuple[str, np.ndarray]]:
-    """Initial action sequences: zeros, the lift-first ones of ``cfg.lift_restarts``, and the
-    reference's CutRearrange restarts."""
+    """Initial action sequences: zeros, the lift-first ones of ``cfg.lift_restarts``, the
+    reference's CutRearrange restarts, and the sideways ones of ``cfg.side_restarts`` (each name once)."""
     A = task.action_dim
     inits = [("zeros", np.zeros((T, A), np.float32))]
     if cfg.lift_restarts:
         inits += _lift_inits(task, skill, T, int(cfg.lift_restarts))
-    if cfg.restarts != "auto" or task.name != "CutRearrange" or configuration is None:
-        return inits
-    # Reference: init_v % 3 == 1 (the cut dough, whose next skill moves a piece with the gripper).
-    tools = skill_tools(task, skill)
-    if not str(configuration.stage).startswith("cut->") or "gripper" not in tools:
-        return inits
-    gx = task.action_slices()["gripper"].start  # gripper x dim
-    for name, val in (("gripper_x-1", -1.0), ("gripper_x+1", 1.0)):
-        a = np.zeros((T, A), np.float32)
-        a[:10, gx] = val
-        inits.append((name, a))
+    if cfg.restarts == "auto" and task.name == "CutRearrange" and configuration is not None:
+        # Reference: init_v % 3 == 1 (the cut dough, whose next skill moves a piece with the gripper).
+        tools = skill_tools(task, skill)
+        if str(configuration.stage).startswith("cut->") and "gripper" in tools:
+            gx = task.action_slices()["gripper"].start  # gripper x dim
+            for name, val in (("gripper_x-1", -1.0), ("gripper_x+1", 1.0)):
+                a = np.zeros((T, A), np.float32)
+                a[:10, gx] = val
+                inits.append((name, a))
+    if cfg.side_restarts:
+        have = {name for name, _ in inits}
+        inits += [(name, a) for name, a in _side_inits(task, skill, T, int(cfg.side_restarts)) if name not in have]
     return inits
 
 
@@ -309,10 +339,12 @@ def solve(env, configuration, skill: str | None, cfg: TrajOptConfig, horizon: in
         iterations += r.iterations
         for k, v in r.timings.items():
             timings[k] = timings.get(k, 0.0) + v
-        # The reference's CutRearrange rule: the largest relative loss drop. Lift restarts start
-        # from other losses than zeros (a lifted dough is far from a flat goal), so there the
-        # lowest objective wins: every restart minimises the same one.
-        drop = -r.best_loss if cfg.lift_restarts else (r.initial_loss - r.best_loss) / max(abs(r.initial_loss), 1e-12)
+        # The reference's CutRearrange rule: the largest relative loss drop. Lift and side restarts
+        # start from other losses than zeros (a lifted dough is far from a flat goal; a sideways
+        # start inflates the drop: one_moved demo 5 took x+1 at NI 0.76 over zeros' 0.83), so
+        # there the lowest objective wins: every restart minimises the same one.
+        lowest = cfg.lift_restarts or cfg.side_restarts
+        drop = -r.best_loss if lowest else (r.initial_loss - r.best_loss) / max(abs(r.initial_loss), 1e-12)
         if best is None or drop > best_drop:
             best, best_drop = r, drop
     assert best is not None
