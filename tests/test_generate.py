@@ -396,3 +396,52 @@ def test_skill_options_enter_the_hashes_only_when_on():
     assert cli_main(["--task", "Lift", "--configs", "1", "--skill-opt", "rolling_pin:foo=1",
                      "--out", "/tmp/never-made"]) == 2
     assert not Path("/tmp/never-made").exists()
+
+
+def test_goal_stage_chains_a_plans_later_skills_of_cutrearrange(tmp_path, capsys):
+    """``goal_stage``: a configuration's goal becomes a later stage of its own scene (the init is
+    unchanged), so CutRearrange's gripper can be demonstrated after the knife toward 'one_moved',
+    and a second gripper skill after the first toward 'both_moved'."""
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import indices_with_stages, make_configuration
+    cr = load_task("CutRearrange")
+    (i,) = indices_with_stages(cr, "train", ["uncut"], 1, 0, 0, "tiny")
+    plain = make_configuration(cr, "train", i, 0, "tiny")
+    assert plain.stage == "uncut->cut"
+    same = make_configuration(cr, "train", i, 0, "tiny", goal_stage="cut")
+    assert same.content_sha256() == plain.content_sha256()
+    later = make_configuration(cr, "train", i, 0, "tiny", goal_stage="one_moved")
+    np.testing.assert_array_equal(later.init_particles, plain.init_particles)
+    assert later.stage == "uncut->one_moved" and later.num_stages == 2
+    assert float(np.abs(later.goal_particles - plain.goal_particles).max()) > 0.05  # a piece moved
+    with pytest.raises(ValueError, match="not a later stage"):
+        make_configuration(cr, "train", i, 0, "tiny", goal_stage="uncut")
+    with pytest.raises(ValueError, match="not a stage"):
+        make_configuration(cr, "train", i, 0, "tiny", goal_stage="eaten")
+    with pytest.raises(ValueError, match="only CutRearrange"):
+        make_configuration(load_task("Lift"), "train", 0, 0, "tiny", goal_stage="cut")
+
+    out = tmp_path / "ds"
+    gen = lambda stage, **kw: generate("CutRearrange", 1, out, workers=0, profile="tiny", iterations=1, progress=False,
+                                       horizon=3, log=lambda s: None, stages=[stage], **kw)
+    assert gen("uncut", skills=["knife"])["done"] == 1
+    s = gen("uncut", skills=["gripper"], after="knife", goal_stage="one_moved")
+    assert s["done"] == 1, s["errors"]
+    (f,) = out.glob("*_gripper-after-knife-to-one_moved.npz")
+    c = read_trajectory(f)
+    assert c.meta.skill == "gripper" and c.meta.config_index == i
+    assert c.meta.extra["stage"] == "after_knife->one_moved"
+    np.testing.assert_allclose(c.goal_particles, later.goal_particles)
+    # the same tool twice: only toward a later goal
+    with pytest.raises(ValueError, match="later stage"):
+        gen("cut", skills=["gripper"], after="gripper")
+    assert gen("cut", skills=["gripper"])["done"] == 1
+    s = gen("cut", skills=["gripper"], after="gripper", goal_stage="both_moved")
+    assert s["done"] == 1, s["errors"]
+    (g,) = out.glob("*_gripper-after-gripper-to-both_moved.npz")
+    assert read_trajectory(g).meta.extra["stage"] == "after_gripper->both_moved"
+    assert gen("cut", skills=["gripper"], after="gripper", goal_stage="both_moved")["skipped"] == 1  # resumes
+    # a goal before the init fails before any job runs, as a usage error on the command line
+    assert cli_main(["--task", "CutRearrange", "--configs", "1", "--profile", "tiny", "--out", str(out),
+                     "--stages", "one_moved", "--tools", "gripper", "--goal-stage", "cut", "--workers", "0"]) == 2
+    assert "not a later stage" in capsys.readouterr().err

@@ -45,7 +45,7 @@ def plan_jobs(task: str, configs: int, skills: Sequence[str], out: str, profile:
               indices: Sequence[int] | None = None, after: str | None = None,
               skill_options: Mapping[str, Mapping[str, float]] | None = None,
               after_policy: str | None = None, after_policy_id: str | None = None,
-              after_plan: tuple[int, int] = (1000, 500)) -> list[Job]:
+              after_plan: tuple[int, int] = (1000, 500), goal_stage: str | None = None) -> list[Job]:
     """All jobs of a dataset, configuration-major (config 0 every skill, then config 1, ...).
 
     ``skill_iterations`` (skill -> Adam iterations) overrides ``iterations`` for those skills;
@@ -53,12 +53,13 @@ def plan_jobs(task: str, configs: int, skills: Sequence[str], out: str, profile:
     ``indices`` (the configurations, e.g. from ``tasks.generators.indices_with_stages``) replaces
     ``start .. start + configs - 1``. ``after``: every job is a chain job starting after that
     skill's demo (``Job.after``), or after its policy with ``after_policy`` (``Job.after_policy``).
+    ``goal_stage``: every job's goal is that later stage of its scene (``Job.goal_stage``).
     """
     per = dict(skill_iterations or {})
     opts = {k: skill_option_pairs(v) for k, v in dict(skill_options or {}).items()}
     idx = list(range(start, start + configs)) if indices is None else [int(i) for i in indices]
     return [Job(task, split, i, seed, s, profile, preset, per.get(s, iterations), str(out), torch_threads, progress,
-                horizon, after, opts.get(s, ()), after_policy, after_policy_id, tuple(after_plan))
+                horizon, after, opts.get(s, ()), after_policy, after_policy_id, tuple(after_plan), goal_stage)
             for i in idx for s in skills]
 
 
@@ -134,7 +135,8 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
              reuse: Sequence[str | os.PathLike] = (), stages: Sequence[str] | None = None,
              after: str | None = None, after_min_ni: float | None = None,
              skill_options: Mapping[str, Mapping[str, float]] | None = None,
-             after_policy: str | os.PathLike | None = None, after_plan: tuple[int, int] = (1000, 500)) -> dict:
+             after_policy: str | os.PathLike | None = None, after_plan: tuple[int, int] = (1000, 500),
+             goal_stage: str | None = None) -> dict:
     """Generate (or resume) a demonstration dataset.
 
     Args:
@@ -175,6 +177,11 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
             (:mod:`diffskill_ros.generate.policy_chain`; files
             ``<split>_<index>_<skill>-after-<after>-policy-<id>.npz``). No earlier demo is needed.
         after_plan: with ``after_policy``: (seeds, iterations) of that plan's search.
+        goal_stage: each configuration's goal replaced by this later stage of its scene
+            (CutRearrange; ``Job.goal_stage``, files ``...-to-<goal_stage>.npz``): chains of a
+            plan's later skills, e.g. the gripper after the knife's policy (``stages=['uncut']``,
+            ``after='knife'``) toward 'one_moved', or a second gripper skill after the first
+            (``stages=['cut']``, ``after='gripper'``) toward 'both_moved'.
         skill_options: skill -> {optimiser field: value} for those skills, among
             ``trajopt.config.OPTIONAL_DEFAULTS`` (e.g. {'rolling_pin': {'action_hold': 5}});
             part of the dataset's config hash when non-empty, and of those skills' demo hashes.
@@ -199,9 +206,11 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
     if after is not None:
         if after not in known:
             raise ValueError(f"after={after!r} is not a skill of {task} ({known})")
-        if after in skills:
+        if after in skills and goal_stage is None:
+            # the same skill again toward the same goal would redo what the first one did
             raise ValueError(f"after={after!r} is also one of the skills to demonstrate; a chain's second "
-                             f"skill must be another one (e.g. --tools {[k for k in known if k != after][0]})")
+                             f"skill must be another one (e.g. --tools {[k for k in known if k != after][0]}), "
+                             f"or aim at a later stage (goal_stage, CutRearrange's second gripper skill)")
     pid = None
     if after_policy is not None:
         if after is None:
@@ -222,6 +231,12 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
         from diffskill_ros.tasks.generators import indices_with_stages
         indices = indices_with_stages(load_task(task), split, stages, configs, start, seed, profile)
         log(f"stages {list(stages)}: configurations {indices[0]}..{indices[-1]} of {split} ({len(indices)})")
+    if goal_stage is not None:  # a task without later stages, or an init at the goal stage, fails here
+        from diffskill_ros.tasks import load_task
+        from diffskill_ros.tasks.generators import make_configuration
+        for i in (indices or range(start, start + configs))[:1] if configs else ():
+            make_configuration(load_task(task), split, i, seed, profile, goal_stage=goal_stage)
+        log(f"goal stage: every configuration's goal is its scene's {goal_stage!r}")
     chash = config_hash(task, profile, preset, iterations, horizon, skill_iterations, skill_options=skill_options)
     Manifest.open(out, task=task, generator_version=GENERATOR_VERSION, sim_profile=profile, config_hash=chash)
     scan = reconcile(out)
@@ -236,7 +251,7 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
                          torch_threads=torch_threads, progress=progress and in_process, horizon=horizon,
                          skill_iterations=skill_iterations, indices=indices, after=after,
                          skill_options=skill_options, after_policy=after_policy, after_policy_id=pid,
-                         after_plan=tuple(int(v) for v in after_plan))
+                         after_plan=tuple(int(v) for v in after_plan), goal_stage=goal_stage)
     if after is not None and after_policy is None:
         missing = sorted({j.after_filename for j in jobs_all if not manifest.is_finished(out, j.after_filename)})
         if missing:

@@ -62,6 +62,11 @@ def _gen_parser() -> argparse.ArgumentParser:
                         "<split>_<index>_<skill>-after-SKILL-policy-<models id>.npz")
     p.add_argument("--after-plan", type=int, nargs=2, default=(1000, 500), metavar=("SEEDS", "ITERS"),
                    help="with --after-policy: the plan's seeds and Adam iterations (default 1000 500, as evaluate)")
+    p.add_argument("--goal-stage", default=None, metavar="STAGE",
+                   help="replace each configuration's goal by this later stage of its scene (CutRearrange: cut, "
+                        "one_moved, both_moved): chains toward what a plan's later skill aims at, e.g. --stages "
+                        "uncut --tools gripper --after knife --goal-stage one_moved, or --stages cut --tools "
+                        "gripper --after gripper --goal-stage both_moved; files ...-to-STAGE.npz")
     p.add_argument("--seed", type=int, default=0, help="configuration seed")
     p.add_argument("--ray-address", default=None, metavar="ADDR",
                    help="run the jobs on this Ray cluster (e.g. 127.0.0.1:6379) instead of the local pool")
@@ -129,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
                            horizon=a.horizon, skill_iterations=skill_iters or None, reuse=a.reuse,
                            stages=a.stages, after=a.after,
                            after_min_ni=a.after_min_ni, skill_options=skill_opts or None,
-                           after_policy=a.after_policy, after_plan=tuple(a.after_plan))
+                           after_policy=a.after_policy, after_plan=tuple(a.after_plan), goal_stage=a.goal_stage)
     except (ValueError, FileNotFoundError, CheckpointError) as e:
         print(str(e), file=sys.stderr)
         return 2

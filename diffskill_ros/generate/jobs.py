@@ -26,6 +26,8 @@ _ENVS: dict = {}
 
 #: Separator in a chain demo's file name: ``train_00003_rolling_pin-after-spatula.npz``.
 AFTER_SEP = "-after-"
+#: Separator before a job's goal stage: ``train_00002_gripper-after-knife-to-one_moved.npz``.
+GOAL_SEP = "-to-"
 
 #: A chain start whose replay of the earlier demo ends farther than this (m, max over particles)
 #: from that demo's recorded last frame is refused: the demo was made by other simulator code.
@@ -61,6 +63,9 @@ class Job:
         after_policy_id: :func:`~diffskill_ros.generate.policy_chain.policy_id` of ``after_policy``
             and ``after_plan`` when the job was planned (in the file name).
         after_plan: (seeds, iterations) of that plan's search.
+        goal_stage: the configuration's goal replaced by this later stage of its scene
+            (``tasks.generators.make_configuration``; CutRearrange), e.g. a gripper chain after the
+            knife toward 'one_moved'; the file name's skill part ends ``-to-<goal_stage>``.
     """
 
     task: str
@@ -80,21 +85,33 @@ class Job:
     after_policy: str | None = None
     after_policy_id: str | None = None
     after_plan: tuple = (1000, 500)
+    goal_stage: str | None = None
 
     @property
     def filename(self) -> str:
         """The trajectory file name (``data.trajectory.trajectory_filename``; a chain job's skill
-        part is ``<skill>-after-<after>``, a policy chain's ``<skill>-after-<after>-policy-<id>``)."""
+        part is ``<skill>-after-<after>``, a policy chain's ``<skill>-after-<after>-policy-<id>``;
+        with ``goal_stage`` followed by ``-to-<goal_stage>``)."""
         from diffskill_ros.data.trajectory import trajectory_filename
         from diffskill_ros.generate.policy_chain import POLICY_TAG
         name = self.skill if self.after is None else f"{self.skill}{AFTER_SEP}{self.after}"
         if self.after_policy is not None:
             name += f"{POLICY_TAG}{self.after_policy_id}"
+        if self.goal_stage is not None:
+            name += f"{GOAL_SEP}{self.goal_stage}"
         return trajectory_filename(self.split, self.index, name)
+
+    def configuration(self, profile=None):
+        """The job's (base) configuration: ``make_configuration`` with its goal stage."""
+        from diffskill_ros.tasks import load_task
+        from diffskill_ros.tasks.generators import make_configuration
+        return make_configuration(load_task(self.task), self.split, self.index, self.seed,
+                                  profile or self.profile, goal_stage=self.goal_stage)
 
     @property
     def after_filename(self) -> str | None:
-        """The file of the demo a chain job starts after (None for a plain job or a policy chain)."""
+        """The file of the demo a chain job starts after (None for a plain job or a policy chain):
+        ``after``'s plain demo of the same configuration (toward the configuration's own goal)."""
         from diffskill_ros.data.trajectory import trajectory_filename
         if self.after is None or self.after_policy is not None:
             return None
@@ -221,9 +238,7 @@ def demo_inputs_hash(job: Job, conf=None) -> str:
         conf: the job's (base) configuration if already made (else it is generated, a few ms).
     """
     if conf is None:
-        from diffskill_ros.tasks import load_task
-        from diffskill_ros.tasks.generators import make_configuration
-        conf = make_configuration(load_task(job.task), job.split, job.index, job.seed, job.profile)
+        conf = job.configuration()
     settings = config_hash(job.task, job.profile, job.preset, job.iterations, job.horizon, skill=job.skill,
                            generator=False, options=job.options)
     parts = [settings, job.optimizer_seed(), conf.content_sha256()]
@@ -322,7 +337,7 @@ def make_demo(job: Job, chash: str):
     t0 = time.perf_counter()
     env = get_env(job.task, job.profile)
     task = env.task
-    conf = base = make_configuration(task, job.split, job.index, job.seed, job.profile)
+    conf = base = make_configuration(task, job.split, job.index, job.seed, job.profile, goal_stage=job.goal_stage)
     chain_info = {}
     if job.after_policy is not None:
         from diffskill_ros.generate.policy_chain import policy_chain_configuration

@@ -58,8 +58,9 @@ def policy_id(models_dir: str | Path, n_seeds: int, iterations: int) -> str:
 def split_chain_name(skill_part: str) -> tuple[str, str | None, str | None]:
     """``'rolling_pin-after-spatula-policy-1a2b3c4d'`` -> ('rolling_pin', 'spatula', '1a2b3c4d');
     a demo chain's ``'rolling_pin-after-spatula'`` -> (..., 'spatula', None); a plain skill ->
-    (skill, None, None)."""
-    from diffskill_ros.generate.jobs import AFTER_SEP
+    (skill, None, None). A goal stage's ``-to-<stage>`` suffix is dropped."""
+    from diffskill_ros.generate.jobs import AFTER_SEP, GOAL_SEP
+    skill_part = skill_part.split(GOAL_SEP, 1)[0]
     if AFTER_SEP not in skill_part:
         return skill_part, None, None
     skill, rest = skill_part.split(AFTER_SEP, 1)

@@ -129,7 +129,7 @@ def split_size(task: TaskConfig, split: str) -> int:
 
 
 def make_configuration(task: TaskConfig, split: str, index: int, seed: int = 0,
-                       profile: str | SimProfile = "cpu") -> Configuration:
+                       profile: str | SimProfile = "cpu", goal_stage: str | None = None) -> Configuration:
     """Generate configuration ``index`` of ``split`` for ``task``.
 
     Args:
@@ -138,6 +138,11 @@ def make_configuration(task: TaskConfig, split: str, index: int, seed: int = 0,
         index: 0 <= index < split_size(task, split).
         seed: global seed (different seeds give different datasets).
         profile: simulation profile (name or object): sets the particle density and capacity.
+        goal_stage: a later stage of the same drawn scene as the goal instead of the drawn one
+            (CutRearrange only, whose generator draws every stage of a scene whatever the pair, so
+            the init is the configuration's own): e.g. the cut dough of an uncut -> cut
+            configuration toward its one_moved goal, where a plan's first gripper skill aims
+            after the knife. None = the drawn pair.
 
     Returns:
         A validated :class:`Configuration`.
@@ -156,9 +161,19 @@ def make_configuration(task: TaskConfig, split: str, index: int, seed: int = 0,
     ctx = _Context(task, prof, res, p)
     rng = np.random.default_rng([int(seed), _task_id(task.name), SPLIT_IDS[split], int(index)])
     pairs = p["pairs"][split]
+    if goal_stage is not None and p["kind"] != "cut_rearrange":
+        raise ValueError(f"goal_stage: {task.name}'s generator draws its goal by the pair; only CutRearrange's "
+                         f"draws every stage of one scene")
+    if goal_stage is not None and goal_stage not in _CR_STAGES:
+        raise ValueError(f"goal_stage {goal_stage!r} is not a stage of {task.name} ({list(_CR_STAGES)})")
     problems: list[str] = []
     for _ in range(MAX_ATTEMPTS):
         init_kind, goal_kind = pairs[int(rng.integers(len(pairs)))]
+        if goal_stage is not None:
+            if _CR_STAGES.index(goal_stage) <= _CR_STAGES.index(init_kind):
+                raise ValueError(f"{task.name} {split}[{index}] starts at {init_kind!r}: goal_stage "
+                                 f"{goal_stage!r} is not a later stage")
+            goal_kind = goal_stage
         draw = _GENERATORS[p["kind"]](ctx, rng, init_kind, goal_kind)
         for name, arr in (("init", draw.init), ("goal", draw.goal)):
             if len(arr) > prof.max_particles:
