@@ -428,10 +428,19 @@ def test_goal_stage_chains_a_plans_later_skills_of_cutrearrange(tmp_path, capsys
     s = gen("uncut", skills=["gripper"], after="knife", goal_stage="one_moved")
     assert s["done"] == 1, s["errors"]
     (f,) = out.glob("*_gripper-after-knife-to-one_moved.npz")
+    from diffskill_ros.generate.jobs import goal_stage_of
+    from diffskill_ros.generate.policy_chain import split_chain_name
+    assert goal_stage_of(f.name) == "one_moved" and goal_stage_of("train_00001_gripper.npz") is None
+    assert split_chain_name(f.stem.split("_", 2)[2]) == ("gripper", "knife", None)
     c = read_trajectory(f)
     assert c.meta.skill == "gripper" and c.meta.config_index == i
     assert c.meta.extra["stage"] == "after_knife->one_moved"
     np.testing.assert_allclose(c.goal_particles, later.goal_particles)
+    import diffskill_ros.generate.jobs as jobs
+    from diffskill_ros.evaluation.imitation_gap import demo_start
+    start = demo_start(jobs.get_env("CutRearrange", "tiny"), out, f.name, c)  # rebuilt with its goal stage
+    assert start.stage == "after_knife->one_moved"
+    np.testing.assert_array_equal(start.goal_particles, later.goal_particles)
     # the same tool twice: only toward a later goal
     with pytest.raises(ValueError, match="later stage"):
         gen("cut", skills=["gripper"], after="gripper")

@@ -108,16 +108,17 @@ def demo_start(env, data_dir: Path, name: str, tr) -> Any:
     (``<split>_<index>_<skill>-after-<earlier>.npz``) is rebuilt by replaying the earlier demo, a
     policy chain's (``...-after-<earlier>-policy-<id>.npz``) by planning and executing again with
     the models it names (``extra['after_policy']``, which must still be those models)."""
-    from diffskill_ros.generate.jobs import Job, chain_configuration
+    from diffskill_ros.generate.jobs import Job, chain_configuration, goal_stage_of
     from diffskill_ros.generate.policy_chain import policy_chain_configuration, split_chain_name
     from diffskill_ros.tasks.generators import make_configuration
 
     m = tr.meta
-    conf = make_configuration(env.task, m.split, m.config_index, m.seed, m.sim_profile)
+    goal_stage = goal_stage_of(name)
+    conf = make_configuration(env.task, m.split, m.config_index, m.seed, m.sim_profile, goal_stage=goal_stage)
     _, after, pid = split_chain_name(Path(name).stem.split("_", 2)[2])
     if after is not None:
         job = Job(m.task, m.split, m.config_index, m.seed, m.skill, m.sim_profile, str(m.extra.get("preset")),
-                  None, str(data_dir), after=after)
+                  None, str(data_dir), after=after, goal_stage=goal_stage)
         if pid is None:
             conf, _ = chain_configuration(env, job, conf)
         else:

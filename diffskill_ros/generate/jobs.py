@@ -34,6 +34,12 @@ GOAL_SEP = "-to-"
 MAX_REPLAY_ERROR_M = 0.01
 
 
+def goal_stage_of(filename: str) -> str | None:
+    """The goal stage a demo file's name carries (``...-to-<stage>.npz``, ``Job.goal_stage``), or None."""
+    stem = Path(filename).name.removesuffix(".npz")
+    return stem.rsplit(GOAL_SEP, 1)[1] if GOAL_SEP in stem else None
+
+
 @dataclass(frozen=True)
 class Job:
     """One (configuration, skill) demonstration to make.
