@@ -569,3 +569,22 @@ def test_the_vae_stage_fits_the_latent_prior_and_the_cli_refits_it(tiny_run, tmp
     loaded = load_skill_models(run)
     assert loaded.latent_prior is None and LATENT_PRIOR_JSON in loaded.latent_prior_error
     assert main(["--data", str(root / "data"), "--models", str(tmp_path / "nope")]) == 2
+
+
+def test_the_cli_trains_on_several_directories_as_one(tmp_path, capsys):
+    """``train --data A B``: both directories' demos are one dataset (its digest joins theirs), and
+    a stage continued on the same directories finds its VAE; on one of them alone it does not."""
+    from diffskill_ros.train.__main__ import main
+    make_synthetic_dataset(tmp_path / "a", n_traj=2, T=3, seed=0)
+    make_synthetic_dataset(tmp_path / "b", n_traj=3, T=3, seed=1)
+    both = [str(tmp_path / "a"), str(tmp_path / "b")]
+    common = ["--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "8", "--no-tensorboard", "--no-progress"]
+    assert main(["--data", *both, "--stage", "vae", *common]) == 0
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["n_trajectories"] == 2 * (2 + 3)  # two tools per configuration
+    ds = DemoDataset.load(both)
+    assert m["dataset_manifest_sha256"] == ds.manifest_digest != DemoDataset.load(tmp_path / "a").manifest_digest
+    capsys.readouterr()
+    assert main(["--data", *both, "--stage", "skills", *common]) == 0
+    with pytest.raises(CheckpointError):
+        main(["--data", both[0], "--stage", "bc", *common])

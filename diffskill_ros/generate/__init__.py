@@ -231,11 +231,13 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
         from diffskill_ros.tasks.generators import indices_with_stages
         indices = indices_with_stages(load_task(task), split, stages, configs, start, seed, profile)
         log(f"stages {list(stages)}: configurations {indices[0]}..{indices[-1]} of {split} ({len(indices)})")
-    if goal_stage is not None:  # a task without later stages, or an init at the goal stage, fails here
+    if goal_stage is not None:
+        # before the manifest: another task, an unknown stage or one not after the init fails here
         from diffskill_ros.tasks import load_task
         from diffskill_ros.tasks.generators import make_configuration
-        for i in (indices or range(start, start + configs))[:1] if configs else ():
-            make_configuration(load_task(task), split, i, seed, profile, goal_stage=goal_stage)
+        if configs > 0:
+            first = indices[0] if indices else start
+            make_configuration(load_task(task), split, first, seed, profile, goal_stage=goal_stage)
         log(f"goal stage: every configuration's goal is its scene's {goal_stage!r}")
     chash = config_hash(task, profile, preset, iterations, horizon, skill_iterations, skill_options=skill_options)
     Manifest.open(out, task=task, generator_version=GENERATOR_VERSION, sim_profile=profile, config_hash=chash)

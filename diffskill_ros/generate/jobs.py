@@ -107,12 +107,12 @@ class Job:
             name += f"{GOAL_SEP}{self.goal_stage}"
         return trajectory_filename(self.split, self.index, name)
 
-    def configuration(self, profile=None):
+    def configuration(self):
         """The job's (base) configuration: ``make_configuration`` with its goal stage."""
         from diffskill_ros.tasks import load_task
         from diffskill_ros.tasks.generators import make_configuration
-        return make_configuration(load_task(self.task), self.split, self.index, self.seed,
-                                  profile or self.profile, goal_stage=self.goal_stage)
+        return make_configuration(load_task(self.task), self.split, self.index, self.seed, self.profile,
+                                  goal_stage=self.goal_stage)
 
     @property
     def after_filename(self) -> str | None:
@@ -336,14 +336,13 @@ def make_demo(job: Job, chash: str):
 
     from diffskill_ros.data.trajectory import Trajectory, TrajectoryMeta
     from diffskill_ros.losses import ShapeMetric
-    from diffskill_ros.tasks.generators import make_configuration
     from diffskill_ros.trajopt.optimizer import solve
     from diffskill_ros.trajopt.reset_motion import reset_motion
 
     t0 = time.perf_counter()
     env = get_env(job.task, job.profile)
     task = env.task
-    conf = base = make_configuration(task, job.split, job.index, job.seed, job.profile, goal_stage=job.goal_stage)
+    conf = base = job.configuration()
     chain_info = {}
     if job.after_policy is not None:
         from diffskill_ros.generate.policy_chain import policy_chain_configuration
