@@ -105,3 +105,77 @@ def test_policy_chain_bad_input_fails_before_anything_is_written(run, tmp_path, 
     assert cli_main(["--task", "LiftSpread", "--configs", "1", "--profile", "tiny", "--out", str(out),
                      "--tools", "rolling_pin", "--after", "spatula", "--after-policy", str(tmp_path / "none")]) == 2
     assert "checkpoint.json" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.fixture(scope="module")
+def cr_run(tmp_path_factory):
+    """Tiny CutRearrange models (knife and gripper) on one knife and one gripper demo."""
+    from diffskill_ros.train import TrainConfig
+    from diffskill_ros.train.run import train_run
+    root = tmp_path_factory.mktemp("crchain")
+    for tool, stage in (("knife", "uncut"), ("gripper", "cut")):
+        s = generate("CutRearrange", 1, root / "ds", skills=[tool], workers=0, profile="tiny", iterations=0,
+                     progress=False, horizon=H, log=lambda s: None, stages=[stage])
+        assert s["done"] == 1, s["errors"]
+    cfg = TrainConfig(vae_epochs=1, skill_epochs=1, bc_epochs=0, batch_size=4, vae_batch_size=4, n_buffer_neg=4,
+                      n_random_neg=4, head_hidden=(16,), tensorboard=False, progress=False, stage="vae")
+    train_run(root / "ds", root / "run", cfg)
+    train_run(root / "ds", root / "run", dataclasses.replace(cfg, stage="skills"))
+    (root / "run" / "planner.json").write_text('{"objective": "log"}\n')
+    return root / "run"
+
+
+def test_a_policy_chain_after_two_skills_runs_the_plans_first_two(cr_run, tmp_path):
+    """``after='knife+gripper'``: plan (knife, gripper, gripper) and run the first two policies, each
+    toward its decoded subgoal; the demo of the third skill starts there, toward the goal stage."""
+    import diffskill_ros.generate.jobs as jobs
+    from diffskill_ros.generate.policy_chain import policy_chain_configuration, policy_id, split_chain_name
+    from diffskill_ros.models.checkpoint import load_skill_models
+    from diffskill_ros.planning.config import PlannerConfig
+    from diffskill_ros.planning.execute import SkillExecutor, execute_plan, models_policy
+    from diffskill_ros.planning.search import plan_goal_images, plan_with_models
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import indices_with_stages, make_configuration
+
+    out = tmp_path / "ds"
+    gen = lambda **kw: generate("CutRearrange", 1, out, workers=0, profile="tiny", iterations=0, progress=False,  # noqa: E731
+                                horizon=H, log=lambda s: None, stages=["uncut"], skills=["gripper"],
+                                after_policy=str(cr_run), after_plan=PLAN, **kw)
+    with pytest.raises(ValueError, match="only a policy chain"):
+        generate("CutRearrange", 1, out, workers=0, profile="tiny", skills=["gripper"], after="knife+gripper",
+                 goal_stage="both_moved", log=lambda s: None)
+    with pytest.raises(ValueError, match="not a skill"):
+        gen(after="knife+spoon", goal_stage="both_moved")
+    s = gen(after="knife+gripper", goal_stage="both_moved")
+    assert s["done"] == 1, s["errors"]
+    pid = policy_id(cr_run, *PLAN)
+    (f,) = out.glob("*.npz")
+    assert f.name.endswith(f"_gripper-after-knife+gripper-policy-{pid}-to-both_moved.npz")
+    assert split_chain_name(f.stem.split("_", 2)[2]) == ("gripper", "knife+gripper", pid)
+    c = read_trajectory(f)
+    assert c.meta.extra["stage"] == "after_knife+gripper->both_moved"
+    # by hand: plan the three skills, execute the first two
+    cr = load_task("CutRearrange")
+    (i,) = indices_with_stages(cr, "train", ["uncut"], 1, 0, 0, "tiny")
+    base = make_configuration(cr, "train", i, 0, "tiny", goal_stage="both_moved")
+    models = load_skill_models(cr_run, parts=("vae", "skills"))
+    models.eval()
+    env = jobs.get_env("CutRearrange", "tiny")
+    env.reset(base)
+    goal = env.goal_images()
+    obs = lambda rgb, depth: models.observation(rgb, depth)[None]  # noqa: E731
+    knife, grip = (models.config.action_tools.index(n) for n in ("knife", "gripper"))
+    cfg = PlannerConfig(horizon=3, n_seeds=PLAN[0], iterations=PLAN[1], objective="log")
+    res = plan_with_models(models, obs(*env.render()), obs(*goal), cfg, [(knife, grip, grip)])
+    rgb, depth = plan_goal_images(models, res.latents, goal, cfg)
+    trace = execute_plan(env, SkillExecutor(models_policy(models), [knife, grip],
+                                            [obs(rgb[k], depth[k]) for k in range(2)], env.action_dim), obs, record=False)
+    x = env.particles()
+    job = jobs.Job("CutRearrange", "train", i, 0, "gripper", "tiny", "fast", 0, str(out), horizon=H,
+                   after="knife+gripper", after_policy=str(cr_run), after_policy_id=pid, after_plan=PLAN,
+                   goal_stage="both_moved")
+    conf, info = policy_chain_configuration(env, job, base)
+    np.testing.assert_allclose(conf.init_particles, x, atol=1e-6)
+    assert info["after_policy_steps"] == sum(trace.skill_steps[:2]) == c.meta.extra["after_policy_steps"]
+    with pytest.raises(ValueError, match="leave no step"):
+        policy_chain_configuration(env, dataclasses.replace(job, after="knife+gripper+gripper"), base)

@@ -25,8 +25,8 @@ import time
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
-from diffskill_ros.generate.jobs import (GENERATOR_VERSION, Job, config_hash, get_env, make_demo, run_job,
-                                        skill_option_pairs)
+from diffskill_ros.generate.jobs import (AFTER_JOIN, GENERATOR_VERSION, Job, config_hash, get_env, make_demo,
+                                        run_job, skill_option_pairs)
 
 __all__ = ["GENERATOR_VERSION", "Job", "config_hash", "get_env", "make_demo", "run_job", "plan_jobs", "generate",
            "default_skills"]
@@ -172,7 +172,8 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
             that succeeds goes on from; LiftSpread session 25: after a spatula demo below 0.5 the
             pin's demos reached -1.0 to 0.07). ``configs`` still counts them.
         after_policy: with ``after``: policy chains (DAgger-style). Each starts where a models
-            directory's own plan leaves the dough after its first skill, ``after``'s policy toward
+            directory's own plan leaves the dough after its first skill (or first skills, ``after``
+            naming several joined by '+', e.g. 'knife+gripper'), ``after``'s policy toward
             its planned subgoal, as ``evaluate --method diffskill`` runs it
             (:mod:`diffskill_ros.generate.policy_chain`; files
             ``<split>_<index>_<skill>-after-<after>-policy-<id>.npz``). No earlier demo is needed.
@@ -204,9 +205,14 @@ def generate(task: str, configs: int, out: str | os.PathLike, skills: Sequence[s
         if unknown:
             raise ValueError(f"{name} names skills {unknown} that {task} does not have ({known})")
     if after is not None:
-        if after not in known:
-            raise ValueError(f"after={after!r} is not a skill of {task} ({known})")
-        if after in skills and goal_stage is None:
+        earlier = after.split(AFTER_JOIN)
+        if any(k not in known for k in earlier):
+            raise ValueError(f"after={after!r} is not a skill of {task} ({known}), nor several joined by "
+                             f"{AFTER_JOIN!r}")
+        if len(earlier) > 1 and after_policy is None:
+            raise ValueError(f"after={after!r} names several skills: only a policy chain (after_policy) runs "
+                             f"a plan's first skills; a demo chain follows one earlier demo")
+        if set(earlier) & set(skills) and goal_stage is None:
             # the same skill again toward the same goal would redo what the first one did
             raise ValueError(f"after={after!r} is also one of the skills to demonstrate; a chain's second "
                              f"skill must be another one (e.g. --tools {[k for k in known if k != after][0]}), "

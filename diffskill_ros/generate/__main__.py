@@ -59,7 +59,8 @@ def _gen_parser() -> argparse.ArgumentParser:
                    help="with --after: policy chains (DAgger-style) instead of demo chains: start each where "
                         "MODELS' own plan leaves the dough after its first skill, SKILL's policy toward its planned "
                         "subgoal, as evaluate --method diffskill runs it (no earlier demo needed); files "
-                        "<split>_<index>_<skill>-after-SKILL-policy-<models id>.npz")
+                        "<split>_<index>_<skill>-after-SKILL-policy-<models id>.npz. --after knife+gripper runs "
+                        "the plan's first two skills")
     p.add_argument("--after-plan", type=int, nargs=2, default=(1000, 500), metavar=("SEEDS", "ITERS"),
                    help="with --after-policy: the plan's seeds and Adam iterations (default 1000 500, as evaluate)")
     p.add_argument("--goal-stage", default=None, metavar="STAGE",

@@ -26,6 +26,8 @@ _ENVS: dict = {}
 
 #: Separator in a chain demo's file name: ``train_00003_rolling_pin-after-spatula.npz``.
 AFTER_SEP = "-after-"
+#: Joins the earlier skills of a policy chain that starts after several (``knife+gripper``).
+AFTER_JOIN = "+"
 #: Separator before a job's goal stage: ``train_00002_gripper-after-knife-to-one_moved.npz``.
 GOAL_SEP = "-to-"
 
@@ -60,7 +62,9 @@ class Job:
         horizon: action steps T (None = the task's, 50).
         after: a chain's second skill: start where ``after``'s demo of the same configuration (in
             ``out``) leaves the dough, replayed and followed by the executor's tool reset
-            (:func:`chain_configuration`); None = from the configuration's own start.
+            (:func:`chain_configuration`); None = from the configuration's own start. A policy
+            chain may name several earlier skills joined by ``+`` ('knife+gripper'): the plan's
+            first skills, run in that order.
         options: (field, value) pairs of this skill's optimiser settings among
             ``trajopt.config.OPTIONAL_DEFAULTS`` (e.g. (('action_hold', 5),)), sorted by field.
         after_policy: with ``after``: a models directory whose plan's first skill (``after``'s

@@ -13,6 +13,10 @@ chain start is what the models' own plan gives, exactly as ``evaluate --method d
 3. execute the plan's first skill toward its decoded subgoal with the executor's settings
    (``planning.config.ExecutorConfig``: up to T policy steps, the tools reset, the zero steps).
 
+Several earlier skills (``--after knife+gripper``) plan (knife, gripper, skill, ...) and execute
+the first two, each toward its subgoal: the start of a plan's third skill (CutRearrange's second
+gripper skill, whose demos otherwise start after a generated first move, docs/RESULTS.md session 38).
+
 The dough at rest after that is the new start; goal and tool start poses stay the
 configuration's. The file name carries an id of the models and planner budget
 (``<split>_<index>_<skill>-after-<earlier>-policy-<id>.npz``), so datasets can gather the chain
@@ -120,8 +124,14 @@ def policy_chain_configuration(env, job, conf) -> tuple[Any, dict[str, Any]]:
                              f"the models have {list(names)})")
         return names.index(tools[0])
 
+    from diffskill_ros.generate.jobs import AFTER_JOIN
+    earlier = job.after.split(AFTER_JOIN)
     H = task.num_stages
-    seq = (tool_id(job.after),) + (tool_id(job.skill),) * (H - 1)
+    if len(earlier) >= H:
+        raise ValueError(f"after={job.after!r}: {len(earlier)} earlier skills leave no step of {task.name}'s "
+                         f"{H}-skill plan to {job.skill}")
+    n = len(earlier)
+    seq = tuple(tool_id(k) for k in earlier) + (tool_id(job.skill),) * (H - n)
     cfg = resolve_for_run(dataclasses.replace(bundle_auto(), horizon=H, n_seeds=int(n_seeds),
                                               iterations=int(iterations)), job.after_policy)
     env.reset(conf)
@@ -134,7 +144,8 @@ def policy_chain_configuration(env, job, conf) -> tuple[Any, dict[str, Any]]:
         obs, goal_obs = observe(*env.render()), observe(*goal)
     res = plan_with_models(models, obs, goal_obs, cfg, [seq])
     rgb, depth = plan_goal_images(models, res.latents, goal, cfg)
-    ex = SkillExecutor(models_policy(models), [seq[0]], [observe(rgb[0], depth[0])], env.action_dim, ExecutorConfig())
+    ex = SkillExecutor(models_policy(models), list(seq[:n]), [observe(rgb[i], depth[i]) for i in range(n)],
+                       env.action_dim, ExecutorConfig())
     trace = execute_plan(env, ex, observe, record=False)
     x = np.array(env.particles(), np.float32)
     x.setflags(write=False)
@@ -145,4 +156,4 @@ def policy_chain_configuration(env, job, conf) -> tuple[Any, dict[str, Any]]:
                                 params={**dict(conf.params), "after_policy": pid})
     return chain, {"after_policy": str(job.after_policy), "after_policy_id": pid, "after_plan": [n_seeds, iterations],
                    "after_ni": float(metric.normalized_improvement(x)), "after_plan_score": float(res.score),
-                   "after_policy_steps": int(trace.skill_steps[0])}
+                   "after_policy_steps": int(sum(trace.skill_steps[:n]))}
