@@ -19,19 +19,24 @@ def _gen(out, **kw):
                     log=lambda s: None, start=0, stages=["spatula_sphere->flat_box"], **kw)
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def _tiny_run(root):
+    """Tiny VAE and skills trained on ``root/ds`` into ``root/run``, with the log planner."""
     from diffskill_ros.train import TrainConfig
     from diffskill_ros.train.run import train_run
-    root = tmp_path_factory.mktemp("pchain")
-    assert _gen(root / "ds", skills=["spatula"])["done"] == 1
-    assert _gen(root / "ds", skills=["rolling_pin"])["done"] == 1
     cfg = TrainConfig(vae_epochs=1, skill_epochs=1, bc_epochs=0, batch_size=4, vae_batch_size=4, n_buffer_neg=4,
                       n_random_neg=4, head_hidden=(16,), tensorboard=False, progress=False, stage="vae")
     train_run(root / "ds", root / "run", cfg)
     train_run(root / "ds", root / "run", dataclasses.replace(cfg, stage="skills"))
     (root / "run" / "planner.json").write_text('{"objective": "log"}\n')
     return root / "run"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pchain")
+    assert _gen(root / "ds", skills=["spatula"])["done"] == 1
+    assert _gen(root / "ds", skills=["rolling_pin"])["done"] == 1
+    return _tiny_run(root)
 
 
 def test_policy_chain_starts_where_the_models_plan_leaves_the_dough(run, tmp_path):
@@ -110,19 +115,12 @@ def test_policy_chain_bad_input_fails_before_anything_is_written(run, tmp_path, 
 @pytest.fixture(scope="module")
 def cr_run(tmp_path_factory):
     """Tiny CutRearrange models (knife and gripper) on one knife and one gripper demo."""
-    from diffskill_ros.train import TrainConfig
-    from diffskill_ros.train.run import train_run
     root = tmp_path_factory.mktemp("crchain")
     for tool, stage in (("knife", "uncut"), ("gripper", "cut")):
         s = generate("CutRearrange", 1, root / "ds", skills=[tool], workers=0, profile="tiny", iterations=0,
                      progress=False, horizon=H, log=lambda s: None, stages=[stage])
         assert s["done"] == 1, s["errors"]
-    cfg = TrainConfig(vae_epochs=1, skill_epochs=1, bc_epochs=0, batch_size=4, vae_batch_size=4, n_buffer_neg=4,
-                      n_random_neg=4, head_hidden=(16,), tensorboard=False, progress=False, stage="vae")
-    train_run(root / "ds", root / "run", cfg)
-    train_run(root / "ds", root / "run", dataclasses.replace(cfg, stage="skills"))
-    (root / "run" / "planner.json").write_text('{"objective": "log"}\n')
-    return root / "run"
+    return _tiny_run(root)
 
 
 def test_a_policy_chain_after_two_skills_runs_the_plans_first_two(cr_run, tmp_path):

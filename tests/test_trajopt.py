@@ -204,6 +204,16 @@ def test_smooth_weight_penalises_action_changes(lift):
     assert r1.losses[0] == pytest.approx(r0.losses[0], rel=1e-6)
 
 
+def _losses_from_each_init(env, conf, cfg, inits, T):
+    """Each restart's own result: what optimize_actions reaches from that init (spatula skill)."""
+    losses = {}
+    for name, a0 in inits.items():
+        env.reset(conf)
+        settle(env, cfg.settle_steps)
+        losses[name] = optimize_actions(env, "spatula", cfg, init=a0, horizon=T).best_loss
+    return losses
+
+
 def test_lift_restarts_try_lift_first_inits_and_keep_the_lowest_objective(lift):
     """lift_restarts n adds n inits with the spatula's y at +1 for the first 10, 20, ... steps;
     solve runs them all and returns the one of lowest objective (each restart's own result is
@@ -219,11 +229,7 @@ def test_lift_restarts_try_lift_first_inits_and_keep_the_lowest_objective(lift):
     assert np.count_nonzero(inits["lift10"]) == 10
     res = solve(env, conf, "spatula", cfg, horizon=T)
     assert res.iterations == 2 * cfg.iterations
-    losses = {}
-    for name, a0 in inits.items():
-        env.reset(conf)
-        settle(env, cfg.settle_steps)
-        losses[name] = optimize_actions(env, "spatula", cfg, init=a0, horizon=T).best_loss
+    losses = _losses_from_each_init(env, conf, cfg, inits, T)
     assert res.restart == min(losses, key=losses.get)
     assert res.best_loss == pytest.approx(min(losses.values()), rel=1e-6)
     # the longest lift leaves a step to act; a skill without a y action, or a bad count, is refused
@@ -254,11 +260,7 @@ def test_side_restarts_try_sideways_inits_and_keep_the_lowest_objective(lift):
         assert (inits[name][:10, x] == val).all() and np.count_nonzero(inits[name]) == 10
     res = solve(env, conf, "spatula", cfg, horizon=T)
     assert res.iterations == 3 * cfg.iterations
-    losses = {}
-    for name, a0 in inits.items():
-        env.reset(conf)
-        settle(env, cfg.settle_steps)
-        losses[name] = optimize_actions(env, "spatula", cfg, init=a0, horizon=T).best_loss
+    losses = _losses_from_each_init(env, conf, cfg, inits, T)
     assert res.restart == min(losses, key=losses.get)
     assert res.best_loss == pytest.approx(min(losses.values()), rel=1e-6)
     assert list(dict(_restart_inits(task, conf, "spatula", T, cfg.replace(side_restarts=2)))) == \
