@@ -39,14 +39,34 @@ def run(tmp_path_factory):
     return _tiny_run(root)
 
 
+def _plan_and_run_first(run, env, base, skills, n):
+    """By hand: plan ``skills`` (tool names) with the run's models from ``base`` with the log
+    objective and PLAN's budget, run the first ``n`` policies toward their decoded subgoals.
+    Returns (the dough's particles after them, the execution trace)."""
+    from diffskill_ros.models.checkpoint import load_skill_models
+    from diffskill_ros.planning.config import PlannerConfig
+    from diffskill_ros.planning.execute import SkillExecutor, execute_plan, models_policy
+    from diffskill_ros.planning.search import plan_goal_images, plan_with_models
+    models = load_skill_models(run, parts=("vae", "skills"))
+    models.eval()
+    env.reset(base)
+    goal = env.goal_images()
+    obs = lambda rgb, depth: models.observation(rgb, depth)[None]  # noqa: E731
+    seq = tuple(models.config.action_tools.index(k) for k in skills)
+    cfg = PlannerConfig(horizon=len(seq), n_seeds=PLAN[0], iterations=PLAN[1], objective="log")
+    res = plan_with_models(models, obs(*env.render()), obs(*goal), cfg, [seq])
+    rgb, depth = plan_goal_images(models, res.latents, goal, cfg)
+    trace = execute_plan(env, SkillExecutor(models_policy(models), list(seq[:n]),
+                                            [obs(rgb[k], depth[k]) for k in range(n)], env.action_dim), obs,
+                         record=False)
+    return env.particles(), trace
+
+
 def test_policy_chain_starts_where_the_models_plan_leaves_the_dough(run, tmp_path):
     import diffskill_ros.generate.jobs as jobs
     from diffskill_ros.evaluation.imitation_gap import demo_start
     from diffskill_ros.generate.policy_chain import policy_id, split_chain_name
-    from diffskill_ros.models.checkpoint import load_skill_models
-    from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig
-    from diffskill_ros.planning.execute import SkillExecutor, execute_plan, models_policy
-    from diffskill_ros.planning.search import plan_goal_images, plan_with_models
+    from diffskill_ros.planning.config import ExecutorConfig
     from diffskill_ros.tasks import load_task
     from diffskill_ros.tasks.generators import make_configuration
 
@@ -64,19 +84,8 @@ def test_policy_chain_starts_where_the_models_plan_leaves_the_dough(run, tmp_pat
     assert 1 <= c.meta.extra["after_policy_steps"] <= ExecutorConfig().max_steps
     # The chain start is the documented procedure, step by step: plan (spatula, pin) with the
     # models' planner.json, run the spatula's policy toward the first decoded subgoal, reset, settle.
-    models = load_skill_models(run, parts=("vae", "skills"))
-    models.eval()
     env = jobs.get_env("LiftSpread", "tiny")
-    env.reset(base)
-    goal = env.goal_images()
-    obs = lambda rgb, depth: models.observation(rgb, depth)[None]  # noqa: E731
-    cfg = PlannerConfig(horizon=2, n_seeds=PLAN[0], iterations=PLAN[1], objective="log")
-    spat, pin = (models.config.action_tools.index(n) for n in ("spatula", "rolling_pin"))
-    res = plan_with_models(models, obs(*env.render()), obs(*goal), cfg, [(spat, pin)])
-    rgb, depth = plan_goal_images(models, res.latents, goal, cfg)
-    execute_plan(env, SkillExecutor(models_policy(models), [spat], [obs(rgb[0], depth[0])], env.action_dim), obs,
-                 record=False)
-    x = env.particles()
+    x, _ = _plan_and_run_first(run, env, base, ("spatula", "rolling_pin"), 1)
     assert float(np.abs(x - base.init_particles).max()) > 1e-3  # the spatula moved the dough
     job = jobs.Job("LiftSpread", "train", 0, 0, "rolling_pin", "tiny", "fast", 0, str(out), horizon=H,
                    after="spatula", after_policy=str(run), after_policy_id=pid, after_plan=PLAN)
@@ -128,10 +137,6 @@ def test_a_policy_chain_after_two_skills_runs_the_plans_first_two(cr_run, tmp_pa
     toward its decoded subgoal; the demo of the third skill starts there, toward the goal stage."""
     import diffskill_ros.generate.jobs as jobs
     from diffskill_ros.generate.policy_chain import policy_chain_configuration, policy_id, split_chain_name
-    from diffskill_ros.models.checkpoint import load_skill_models
-    from diffskill_ros.planning.config import PlannerConfig
-    from diffskill_ros.planning.execute import SkillExecutor, execute_plan, models_policy
-    from diffskill_ros.planning.search import plan_goal_images, plan_with_models
     from diffskill_ros.tasks import load_task
     from diffskill_ros.tasks.generators import indices_with_stages, make_configuration
 
@@ -156,19 +161,8 @@ def test_a_policy_chain_after_two_skills_runs_the_plans_first_two(cr_run, tmp_pa
     cr = load_task("CutRearrange")
     (i,) = indices_with_stages(cr, "train", ["uncut"], 1, 0, 0, "tiny")
     base = make_configuration(cr, "train", i, 0, "tiny", goal_stage="both_moved")
-    models = load_skill_models(cr_run, parts=("vae", "skills"))
-    models.eval()
     env = jobs.get_env("CutRearrange", "tiny")
-    env.reset(base)
-    goal = env.goal_images()
-    obs = lambda rgb, depth: models.observation(rgb, depth)[None]  # noqa: E731
-    knife, grip = (models.config.action_tools.index(n) for n in ("knife", "gripper"))
-    cfg = PlannerConfig(horizon=3, n_seeds=PLAN[0], iterations=PLAN[1], objective="log")
-    res = plan_with_models(models, obs(*env.render()), obs(*goal), cfg, [(knife, grip, grip)])
-    rgb, depth = plan_goal_images(models, res.latents, goal, cfg)
-    trace = execute_plan(env, SkillExecutor(models_policy(models), [knife, grip],
-                                            [obs(rgb[k], depth[k]) for k in range(2)], env.action_dim), obs, record=False)
-    x = env.particles()
+    x, trace = _plan_and_run_first(cr_run, env, base, ("knife", "gripper", "gripper"), 2)
     job = jobs.Job("CutRearrange", "train", i, 0, "gripper", "tiny", "fast", 0, str(out), horizon=H,
                    after="knife+gripper", after_policy=str(cr_run), after_policy_id=pid, after_plan=PLAN,
                    goal_stage="both_moved")
