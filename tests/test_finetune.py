@@ -119,3 +119,21 @@ def test_the_cli_aggregates_several_rounds_of_demos(base, tmp_path, capsys):
     assert hist["data"] == [str(base / "new"), str(tmp_path / "round2")]
     assert hist["data_manifest_sha256"] != one["finetune/data_manifest_sha256"]
     assert hist["data_manifest_sha256s"][0] == one["finetune/data_manifest_sha256"] and len(hist["data_manifest_sha256s"]) == 2
+
+
+def test_policy_weight_decay_shrinks_the_fine_tuned_policy_and_is_recorded(base, tmp_path):
+    """The same fine-tune with a strong decay ends with smaller policy weights; the setting
+    defaults to the trained one (0 here) and is kept in the run's fine-tune history."""
+    def norm(run):
+        m = load_skill_models(run, parts=("vae", "skills"))
+        return sum(float(p.detach().norm()) for n, p in m.named_parameters() if n.startswith("policies.0.") and p.ndim >= 2)
+
+    common = dict(init=str(base / "run"), tools=("rolling_pin",), epochs=3, lr=1e-3, progress=False)
+    finetune_policies(base / "new", tmp_path / "plain", FinetuneConfig(**common))
+    finetune_policies(base / "new", tmp_path / "wd", FinetuneConfig(**common, policy_weight_decay=5.0))
+    assert norm(tmp_path / "wd") < norm(tmp_path / "plain")
+    hist = [json.loads((tmp_path / r / "checkpoint.json").read_text())["extra"]["finetunes"][-1]["config"]
+            for r in ("plain", "wd")]
+    assert hist[0]["policy_weight_decay"] == 0.0 and hist[1]["policy_weight_decay"] == 5.0
+    with pytest.raises(ValueError, match="policy_weight_decay"):
+        FinetuneConfig(init="x", policy_weight_decay=-1.0)

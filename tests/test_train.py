@@ -370,6 +370,10 @@ def test_cli_parser():
     assert config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--policy-shift", "4"])).policy_shift == 4
     with pytest.raises(ValueError, match="policy_shift"):
         TrainConfig(policy_shift=-1)
+    assert config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--policy-weight-decay", "0.01"])) \
+        .policy_weight_decay == 0.01
+    with pytest.raises(ValueError, match="policy_weight_decay"):
+        TrainConfig(policy_weight_decay=float("nan"))
     cfg = config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--skill-by-stage", "uncut=knife",
                                                       "cut=gripper"]))
     assert cfg.skill_by_stage == (("uncut", "knife"), ("cut", "gripper"))

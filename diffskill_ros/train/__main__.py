@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="random-shift augmentation of the policies' training images (skill policies and BC), "
                         "pixels per axis; observation and goal move together. Hurt LiftSpread's spatula, whose goal "
                         f"is a fixed place in the image (docs/RESULTS.md, session 27; default {d.policy_shift}: off, the reference)")
+    p.add_argument("--policy-weight-decay", type=float, default=d.policy_weight_decay,
+                   help="decoupled (AdamW) weight decay on the skill policies' and BC's conv and linear weights, "
+                        f"a regulariser against overfitting the demos (default {d.policy_weight_decay}: plain Adam, the reference)")
     p.add_argument("--goal-recon-p", type=float, default=d.goal_recon_p,
                    help="probability of training a policy on its goal's VAE reconstruction, as the planner's "
                         f"decoded subgoals look (default {d.goal_recon_p})")
@@ -113,7 +116,7 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         vae_beta=a.vae_beta, vae_init=a.vae_init, batch_size=a.batch_size, lr=a.lr,
         n_buffer_neg=a.n_buffer_neg, n_random_neg=a.n_random_neg, head_hidden=a.head_hidden,
         policy_strides=a.policy_strides, policy_ensemble=a.policy_ensemble,
-        policy_shift=a.policy_shift, goal_recon_p=a.goal_recon_p,
+        policy_shift=a.policy_shift, policy_weight_decay=a.policy_weight_decay, goal_recon_p=a.goal_recon_p,
         reward_relabel_p=a.reward_relabel_p, feas_after_reset_p=a.feas_after_reset_p,
         n_cross_tool_neg=a.n_cross_tool_neg, n_mined_neg=a.n_mined_neg, mined_steps=a.mined_steps,
         neg_latent_prior=a.neg_latent_prior, reward_bank_pairs=a.reward_bank_pairs, max_trajectories=a.max_trajectories,

@@ -15,6 +15,7 @@ from diffskill_ros.models.skill_set import SkillModels
 from diffskill_ros.train.augment import random_shift
 from diffskill_ros.train.config import TrainConfig
 from diffskill_ros.train.logs import RunLogger
+from diffskill_ros.train.optim import adam_with_policy_decay
 from diffskill_ros.train.prepared import PreparedData
 from diffskill_ros.train.sampling import PolicyBatch, sample_policy_batch
 
@@ -36,7 +37,7 @@ def train_bc(models: SkillModels, data: PreparedData, cfg: TrainConfig, logger: 
     train_t, val_t = data.split_trajs("train"), data.split_trajs("val")
     val_pb = sample_policy_batch(data.index, val_t, _VAL_N, np.random.default_rng([cfg.seed, 7]), cfg.hindsight_p,
                                  data.done_orig)
-    opt = torch.optim.Adam(models.bc.parameters(), lr=cfg.lr)
+    opt = adam_with_policy_decay(models.bc.parameters(), cfg.lr, cfg.policy_weight_decay, models.bc.parameters())
     steps = max(1, int(np.ceil(data.index.horizon[train_t].sum() / cfg.batch_size)))
     best, best_state = float("inf"), copy.deepcopy(models.bc.state_dict())
     n_samples, t0 = 0, time.perf_counter()

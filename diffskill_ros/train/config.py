@@ -79,6 +79,8 @@ class TrainConfig:
         policy_shift: random-shift augmentation of the policies' training images (skill
             policies and BC), pixels per axis (``train.augment.random_shift``: observation and
             goal move together; not in the reference). 0 = off.
+        policy_weight_decay: decoupled (AdamW) weight decay on the skill policies' and BC's
+            conv and linear weights (``train.optim``; not in the reference). 0 = plain Adam.
         max_trajectories: use only the first n files of the dataset (quick runs).
         skill_by_stage: (initial stage, skill) pairs: a demo whose configuration starts at that
             stage is used only if it is of that skill (the original's CutRearrange rule: knife
@@ -125,6 +127,7 @@ class TrainConfig:
     policy_strides: tuple[int, ...] = (2, 2, 2, 1)
     policy_ensemble: int = 1
     policy_shift: int = 0
+    policy_weight_decay: float = 0.0
     max_trajectories: int | None = None
     skill_by_stage: tuple[tuple[str, str], ...] = ()
     num_threads: int = 1
@@ -146,6 +149,8 @@ class TrainConfig:
             raise ValueError(f"vae_beta must be >= 0, got {self.vae_beta}")
         if not 0 <= self.policy_shift < 32:
             raise ValueError(f"policy_shift must be in [0, 32) pixels, got {self.policy_shift}")
+        if not 0.0 <= self.policy_weight_decay < float("inf"):
+            raise ValueError(f"policy_weight_decay must be a finite number >= 0, got {self.policy_weight_decay}")
         if self.n_cross_tool_neg < 0:
             raise ValueError(f"n_cross_tool_neg must be >= 0, got {self.n_cross_tool_neg}")
         if self.n_mined_neg < 0 or self.mined_steps < 1 or self.mined_lr <= 0:

@@ -58,6 +58,8 @@ class FinetuneConfig:
         hindsight_p: goal relabelling probability (None: the models' training setting).
         goal_recon_p: share of goals replaced by their VAE reconstruction (None: as trained).
         policy_shift: random-shift augmentation, pixels (None: as trained).
+        policy_weight_decay: decoupled weight decay on the policies' weights (``train.optim``;
+            None: as trained, 0 for runs before the setting existed).
         val_fraction: held-out share of the new demos, by trajectory (they pick each member's epoch).
         split_seed: seed of that split.
         seed: seeds torch and numpy.
@@ -73,6 +75,7 @@ class FinetuneConfig:
     hindsight_p: float | None = None
     goal_recon_p: float | None = None
     policy_shift: int | None = None
+    policy_weight_decay: float | None = None
     val_fraction: float = 0.2
     split_seed: int = 42
     seed: int = 0
@@ -87,6 +90,8 @@ class FinetuneConfig:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1): the held-out demos pick the epoch; got {self.val_fraction}")
+        if self.policy_weight_decay is not None and not 0.0 <= self.policy_weight_decay < float("inf"):
+            raise ValueError(f"policy_weight_decay must be a finite number >= 0, got {self.policy_weight_decay}")
         for name in ("hindsight_p", "goal_recon_p"):
             v = getattr(self, name)
             if v is not None and not 0.0 <= v <= 1.0:
@@ -97,8 +102,8 @@ class FinetuneConfig:
         as stored in checkpoint.json; TrainConfig's defaults where it names none)."""
         from diffskill_ros.train.config import TrainConfig
         d = TrainConfig()
-        fill = {k: trained.get(k, getattr(d, k)) for k in ("batch_size", "hindsight_p", "goal_recon_p", "policy_shift")
-                if getattr(self, k) is None}
+        keys = ("batch_size", "hindsight_p", "goal_recon_p", "policy_shift", "policy_weight_decay")
+        fill = {k: trained.get(k, getattr(d, k)) for k in keys if getattr(self, k) is None}
         return dataclasses.replace(self, **fill)
 
 
@@ -139,6 +144,7 @@ def finetune_policies(data_dir: str | os.PathLike | Sequence[str | os.PathLike],
     from diffskill_ros.data.dataset import DemoDataset
     from diffskill_ros.models.checkpoint import load_skill_models, read_checkpoint_info, save_checkpoint
     from diffskill_ros.train.logs import CSV_NAME, RunLogger
+    from diffskill_ros.train.optim import adam_with_policy_decay
     from diffskill_ros.train.plots import plot_loss_curves
     from diffskill_ros.train.prepared import PreparedData
     from diffskill_ros.train.run import seed_everything
@@ -215,7 +221,7 @@ def finetune_policies(data_dir: str | os.PathLike | Sequence[str | os.PathLike],
         p.requires_grad_(False)
     for p in params:
         p.requires_grad_(True)
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    opt = adam_with_policy_decay(params, cfg.lr, cfg.policy_weight_decay, params)
     n_tr = max(int(data.index.horizon[data.tool_trajs(k, "train")].sum()) for k in tools)
     steps = max(1, int(np.ceil(n_tr / cfg.batch_size)))
     n_samples, t0 = 0, time.perf_counter()
@@ -296,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default {d.lr})")
     p.add_argument("--batch-size", type=int, default=None, help="policy batch (default: as the models were trained)")
     p.add_argument("--hindsight-p", type=float, default=None, help="goal relabelling probability (default: as trained)")
+    p.add_argument("--policy-weight-decay", type=float, default=None,
+                   help="decoupled (AdamW) weight decay on the policies' conv and linear weights (default: as trained)")
     p.add_argument("--val-fraction", type=float, default=d.val_fraction,
                    help=f"held-out share of the new demos, by trajectory (default {d.val_fraction})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed (default {d.seed})")
@@ -310,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     from diffskill_ros.models.checkpoint import CheckpointError
     try:
         cfg = FinetuneConfig(init=a.init, tools=tuple(a.tools), epochs=a.epochs, lr=a.lr, batch_size=a.batch_size,
-                             hindsight_p=a.hindsight_p, val_fraction=a.val_fraction, seed=a.seed,
+                             hindsight_p=a.hindsight_p,
+                             policy_weight_decay=a.policy_weight_decay, val_fraction=a.val_fraction, seed=a.seed,
                              num_threads=a.threads, progress=not a.no_progress)
         metrics = finetune_policies(a.data, a.out, cfg)
     except (CheckpointError, ValueError, FileNotFoundError) as e:

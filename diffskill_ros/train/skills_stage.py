@@ -25,6 +25,7 @@ from diffskill_ros.train.augment import random_shift
 from diffskill_ros.train.config import TrainConfig
 from diffskill_ros.train.logs import RunLogger
 from diffskill_ros.train.mined import mine_feasible_pairs
+from diffskill_ros.train.optim import adam_with_policy_decay
 from diffskill_ros.train.prepared import PreparedData
 from diffskill_ros.train.reward_bank import RewardBank, build_reward_bank
 from diffskill_ros.train.sampling import (
@@ -310,7 +311,7 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
     for m in models.vae.parameters():
         m.requires_grad_(False)
     params = [p for n, p in models.named_parameters() if n.startswith(("policies.", "feasibility.", "reward."))]
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    opt = adam_with_policy_decay(params, cfg.lr, cfg.policy_weight_decay, models.policies.parameters())
     # Best weights by validation loss per module; the policies' units (a policy, or each member of
     # an ensemble) come from _step_losses.
     modules = {**{f"feasibility.{k}": (f"feas_{k}",) for k in range(K)}, "reward": ("reward",)}
