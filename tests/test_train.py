@@ -266,6 +266,31 @@ def test_policy_ensemble_retrains_skills_on_a_run_and_bc_keeps_its_count(tiny_ru
         TrainConfig(policy_ensemble=0)
 
 
+def test_policy_weight_decay_changes_only_the_policies_so_plans_stay_reusable(tiny_run, tmp_path):
+    """Skills retrained with and without policy decay from the same VAE and seed: the heads are
+    bitwise equal (the decay reaches the policies only, and at 0 it is plain Adam), the policies'
+    weights are smaller with it."""
+    import shutil
+
+    from diffskill_ros.models.checkpoint import planning_weights_digest
+    root, cfg, _ = tiny_run
+    runs = {}
+    for wd in (0.0, 2.0):
+        run = runs[wd] = tmp_path / f"wd{wd}"
+        shutil.copytree(root / "run", run)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr("diffskill_ros.train.skills_stage.cache_latents", _pca_latents)
+            train_run(root / "data", run, dataclasses.replace(cfg, stage="skills", skill_epochs=3, policy_weight_decay=wd))
+    a, b = (load_skill_models(runs[w], parts=("vae", "skills")).state_dict() for w in (0.0, 2.0))
+    heads = [k for k in a if k.startswith(("feasibility.", "reward."))]
+    assert heads and all(torch.equal(a[k], b[k]) for k in heads)
+    assert planning_weights_digest(runs[0.0]) == planning_weights_digest(runs[2.0]) is not None
+    mats = [k for k in a if k.startswith("policies.") and a[k].ndim >= 2]
+    assert sum(float(b[k].norm()) for k in mats) < sum(float(a[k].norm()) for k in mats)
+    doc = json.loads((runs[2.0] / "checkpoint.json").read_text())
+    assert doc["extra"]["train_config_by_stage"]["skills"]["policy_weight_decay"] == 2.0
+
+
 def test_skills_retrained_with_other_policy_strides_keep_the_vae_and_drop_a_stale_bc(tiny_run, tmp_path):
     """Strides shape the skill policies and BC, not the VAE: a skills continuation loads and keeps
     the stored VAE, stops listing the BC trained on the old architecture; 'bc' then keeps the strides."""
