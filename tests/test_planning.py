@@ -232,24 +232,26 @@ def test_log_objective_recovers_a_subgoal_whose_feasibility_starts_saturated_at_
         PlannerConfig(objective="sum")
 
 
-def _tiny_skill_models(seed=0):
+def _tiny_skill_models(seed=0, feasibility_ensemble=1):
     from diffskill_ros.data import Normalization
     from diffskill_ros.models import HeadConfig, SkillModels, SkillModelsConfig
     torch.manual_seed(seed)
     cfg = SkillModelsConfig(task="LiftSpread", action_tools=("rolling_pin", "spatula"),
-                            action_slices=((0, 4), (4, 10)), head=HeadConfig(hidden=(32, 24)))
+                            action_slices=((0, 4), (4, 10)), head=HeadConfig(hidden=(32, 24)),
+                            feasibility_ensemble=feasibility_ensemble)
     models = SkillModels(cfg, Normalization(0.5, 1.2, -0.1, 0.05)).eval()
     for p in models.parameters():  # spread the logits so that both sides of the floor and ReLUs occur
         p.data.mul_(3.0)
     return models
 
 
-@pytest.mark.parametrize("objective", ["product", "log"])
-def test_fused_loss_and_gradient_equal_autograd(objective):
-    """FusedHeadsLoss (chunked, hand-written input gradients) against autograd over the whole batch."""
+@pytest.mark.parametrize("objective,members", [("product", 1), ("log", 1), ("log", 3)])
+def test_fused_loss_and_gradient_equal_autograd(objective, members):
+    """FusedHeadsLoss (chunked, hand-written input gradients) against autograd over the whole
+    batch, for single feasibility heads and 3-member ensemble heads."""
     from diffskill_ros.planning.fused import FusedHeadsLoss
     from diffskill_ros.planning.search import _batch_terms
-    models = _tiny_skill_models()
+    models = _tiny_skill_models(feasibility_ensemble=members)
     cfg = PlannerConfig(horizon=3, objective=objective)
     seqs = tool_sequences(2, 3)
     N = 7
@@ -261,7 +263,8 @@ def test_fused_loss_and_gradient_equal_autograd(objective):
     f, r = _batch_terms(zr, z_obs, z_goal, rows, models.feasibility_prob, models.reward_value)
     ref = score_terms(f, r, cfg)[1]
     (ref_g,) = torch.autograd.grad(ref.sum(), zr)
-    assert 0.02 < float((f < cfg.feasibility_floor).float().mean()) < 0.95  # both branches of the clamp
+    low = cfg.feasibility_floor if members == 1 else 0.5  # a mean of 3 rarely falls below the floor
+    assert 0.02 < float((f < low).float().mean()) < 0.95  # both branches of the clamp (or of 0.5)
     fused = FusedHeadsLoss.from_models(models, lambda f, r: score_terms(f, r, cfg)[1], chunk=3)  # splits blocks
     loss, grad = fused(z, z_obs, z_goal, seqs, N)
     torch.testing.assert_close(loss, ref.detach(), rtol=1e-5, atol=1e-6)
@@ -392,3 +395,26 @@ def test_data_latent_prior_fused_and_autograd_agree_and_need_the_models_prior(tm
         resolve_for_run(auto, tmp_path)
     with pytest.raises(ValueError, match="latent_prior"):
         PlannerConfig(latent_prior="wide")
+
+
+def test_an_ensemble_feasibility_head_is_its_members_mean_probability():
+    """FeasibilityEnsemble: forward = mean of the members' sigmoids, logits = its logit (stable
+    where every member saturates); the fused planner refuses ragged member counts."""
+    from diffskill_ros.models.heads import feasibility_members
+    from diffskill_ros.planning.fused import FrozenMLP, FusedHeadsLoss
+    models = _tiny_skill_models(feasibility_ensemble=3)
+    head = models.feasibility[0]
+    members = feasibility_members(head)
+    assert len(members) == 3 and not torch.equal(members[0].net[0].weight, members[1].net[0].weight)
+    g = torch.Generator().manual_seed(2)
+    z_t, z_g = torch.randn(64, 8, generator=g), torch.randn(64, 8, generator=g)
+    with torch.no_grad():
+        mean = torch.stack([m(z_t, z_g) for m in members]).mean(0)
+        torch.testing.assert_close(head(z_t, z_g), mean)
+        torch.testing.assert_close(torch.sigmoid(head.logits(z_t, z_g)), mean)
+        far = head.logits(z_t * 1e3, z_g * -1e3)
+    assert torch.isfinite(far).all()
+    assert any(k.startswith("feasibility.0.members.2.") for k in models.state_dict())
+    one = FrozenMLP.from_sequential(members[0].net)
+    with pytest.raises(ValueError, match="same number"):
+        FusedHeadsLoss([[one], [one, one]], one, 1.0, 0.0, lambda f, r: f.sum(-1))

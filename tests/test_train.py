@@ -266,6 +266,39 @@ def test_policy_ensemble_retrains_skills_on_a_run_and_bc_keeps_its_count(tiny_ru
         TrainConfig(policy_ensemble=0)
 
 
+def test_feasibility_ensemble_trains_members_apart_and_the_planner_uses_their_mean(tiny_run, tmp_path):
+    """Skills retrained with 3-member feasibility heads on a run's VAE: the members differ, each
+    keeps its own best epoch, the checkpoint reloads as an ensemble, a 'bc' continuation keeps
+    it, and the planner runs on it (fused and autograd paths agree)."""
+    import shutil
+
+    from diffskill_ros.models.heads import FeasibilityEnsemble, feasibility_members
+    from diffskill_ros.planning import PlannerConfig, plan_with_models
+    root, cfg, m1 = tiny_run
+    run = tmp_path / "fens"
+    shutil.copytree(root / "run", run)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("diffskill_ros.train.skills_stage.cache_latents", _pca_latents)
+        m3 = train_run(root / "data", run, dataclasses.replace(cfg, stage="skills", feasibility_ensemble=3))
+    models = load_skill_models(run, parts=("vae", "skills"), expected_manifest_digest=m3["dataset_manifest_sha256"])
+    head = models.feasibility[0]
+    assert isinstance(head, FeasibilityEnsemble) and models.config.feasibility_ensemble == 3
+    w = [m.net[0].weight for m in feasibility_members(head)]
+    assert not torch.equal(w[0], w[1]) and not torch.equal(w[1], w[2])
+    assert m3["feas_acc"] > 0.6 and np.isfinite(m3["feas_mined/rolling_pin"])
+    assert _curve(read_log(run / "log.csv"), "skills", "val", "feas_0")  # the members' mean loss is logged as the head's
+    train_run(root / "data", run, dataclasses.replace(cfg, stage="bc"))
+    doc = json.loads((run / "checkpoint.json").read_text())
+    assert doc["config"]["feasibility_ensemble"] == 3 and "skills" in doc["weights"] and "bc" in doc["weights"]
+    obs, goal = torch.rand(1, 4, 64, 64), torch.rand(1, 4, 64, 64)
+    kw = dict(horizon=2, n_seeds=16, iterations=10, lr=0.1, dtype="float32")
+    a = plan_with_models(models, obs, goal, PlannerConfig(fused=False, **kw))
+    b = plan_with_models(models, obs, goal, PlannerConfig(fused=True, **kw))
+    assert a.tools == b.tools and b.score == pytest.approx(a.score, rel=1e-4)
+    with pytest.raises(ValueError, match="feasibility_ensemble"):
+        TrainConfig(feasibility_ensemble=0)
+
+
 def test_policy_weight_decay_changes_only_the_policies_so_plans_stay_reusable(tiny_run, tmp_path):
     """Skills retrained with and without policy decay from the same VAE and seed: the heads are
     bitwise equal (the decay reaches the policies only, and at 0 it is plain Adam), the policies'

@@ -133,14 +133,15 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
 
 # The config fields that shape each part's weights (the VAE's KL weight is a training setting).
 _PART_SHAPE = {"vae": ("task", "vae"),
-               "skills": ("task", "action_tools", "action_slices", "head", "policy", "policy_ensemble"),
+               "skills": ("task", "action_tools", "action_slices", "head", "policy", "policy_ensemble",
+                          "feasibility_ensemble"),
                "bc": ("task", "action_tools", "action_slices", "policy")}
 
 
 def _part_shape(config: dict[str, Any], part: str) -> dict[str, Any]:
     """The fields of a stored model config that shape ``part``; configs stored before
-    ``policy_ensemble`` existed had one member."""
-    out = {k: config.get(k, 1 if k == "policy_ensemble" else None) for k in _PART_SHAPE[part]}
+    ``policy_ensemble`` or ``feasibility_ensemble`` existed had one member."""
+    out = {k: config.get(k, 1 if k in ("policy_ensemble", "feasibility_ensemble") else None) for k in _PART_SHAPE[part]}
     if isinstance(out.get("vae"), dict):
         out["vae"] = {k: v for k, v in out["vae"].items() if k != "beta"}
     return out

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from diffskill_ros.data.normalize import Normalization
-from diffskill_ros.models.heads import FeasibilityPredictor, HeadConfig, RewardPredictor
+from diffskill_ros.models.heads import HeadConfig, RewardPredictor, make_feasibility
 from diffskill_ros.models.mlp import check_positive
 from diffskill_ros.models.policy import GoalConditionedPolicy, PolicyConfig, make_policy
 from diffskill_ros.models.vae import RGBDVAE, VAEConfig
@@ -38,6 +38,9 @@ class SkillModelsConfig:
         policy_ensemble: members per skill policy (1: one policy, the reference's; M > 1: a
             :class:`~diffskill_ros.models.policy.PolicyEnsemble` of M, actions averaged). The BC
             baseline stays a single policy.
+        feasibility_ensemble: members per feasibility head (1: the reference's; M > 1: a
+            :class:`~diffskill_ros.models.heads.FeasibilityEnsemble` of M, probabilities averaged).
+            The reward head stays single.
     """
 
     task: str
@@ -47,9 +50,11 @@ class SkillModelsConfig:
     head: HeadConfig = field(default_factory=HeadConfig)
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(action_dim=1))
     policy_ensemble: int = 1
+    feasibility_ensemble: int = 1
 
     def __post_init__(self) -> None:
         check_positive("policy_ensemble", self.policy_ensemble)
+        check_positive("feasibility_ensemble", self.feasibility_ensemble)
         if not self.action_tools or len(self.action_tools) != len(self.action_slices):
             raise ValueError(f"need one action slice per tool, got {self.action_tools} / {self.action_slices}")
         for name, (a, b) in zip(self.action_tools, self.action_slices):
@@ -81,7 +86,7 @@ class SkillModels(nn.Module):
         self.vae = RGBDVAE(c.vae)
         self.policies = nn.ModuleList(make_policy(dataclasses.replace(c.policy, action_dim=b - a), c.policy_ensemble)
                                       for a, b in c.action_slices)
-        self.feasibility = nn.ModuleList(FeasibilityPredictor(c.head) for _ in c.action_tools)
+        self.feasibility = nn.ModuleList(make_feasibility(c.head, c.feasibility_ensemble) for _ in c.action_tools)
         self.reward = RewardPredictor(c.head)
         self.bc = GoalConditionedPolicy(dataclasses.replace(c.policy, action_dim=c.action_dim))
         # the training images' latent distribution (models.latent_prior), set by load_skill_models

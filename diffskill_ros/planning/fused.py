@@ -25,6 +25,7 @@ from typing import Callable, Sequence
 import torch
 from torch import nn
 
+from diffskill_ros.models.heads import feasibility_members
 from diffskill_ros.models.mlp import pair_features
 
 LossTerms = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -84,7 +85,8 @@ class FusedHeadsLoss:
     """Per-seed planner loss and its gradient in z for sorted blocks of seeds (module docstring).
 
     Args:
-        feasibility: per tool k, the MLP of f_k's logit (F = sigmoid(logit)).
+        feasibility: per tool k, the MLP of f_k's logit (F = sigmoid(logit)), or the MLPs of an
+            ensemble head's M members (F = mean_m sigmoid(logit_m)); every tool has the same M.
         reward: the reward MLP (standardised output).
         reward_scale, reward_shift: R = reward_scale * output + reward_shift (Sinkhorn units).
         loss_terms: (F (c, H), R (c,)) -> per-seed loss (c,), differentiable (the planner's cost).
@@ -96,11 +98,15 @@ class FusedHeadsLoss:
             (157 / 87 ms). A (512, 256) activation is 0.5 MB.
     """
 
-    def __init__(self, feasibility: Sequence[FrozenMLP], reward: FrozenMLP, reward_scale: float,
-                 reward_shift: float, loss_terms: LossTerms, chunk: int = 0) -> None:
+    def __init__(self, feasibility: Sequence[FrozenMLP | Sequence[FrozenMLP]], reward: FrozenMLP,
+                 reward_scale: float, reward_shift: float, loss_terms: LossTerms, chunk: int = 0) -> None:
         if chunk < 0:
             raise ValueError(f"chunk must be >= 0 (0 = auto), got {chunk}")
-        self.feasibility, self.reward = list(feasibility), reward
+        self.feasibility = [(f,) if isinstance(f, FrozenMLP) else tuple(f) for f in feasibility]
+        if len({len(f) for f in self.feasibility}) > 1 or not all(self.feasibility):
+            raise ValueError(f"every tool needs the same number (>= 1) of feasibility members, got "
+                             f"{[len(f) for f in self.feasibility]}")
+        self.reward = reward
         self.reward_scale, self.reward_shift = float(reward_scale), float(reward_shift)
         self.loss_terms, self.chunk = loss_terms, int(chunk)
 
@@ -108,7 +114,7 @@ class FusedHeadsLoss:
     def from_models(cls, models, loss_terms: LossTerms, chunk: int = 0) -> "FusedHeadsLoss":
         """From :class:`~diffskill_ros.models.SkillModels` (its heads and reward normalisation)."""
         norm = models.normalization
-        return cls([FrozenMLP.from_sequential(h.net) for h in models.feasibility],
+        return cls([[FrozenMLP.from_sequential(m.net) for m in feasibility_members(h)] for h in models.feasibility],
                    FrozenMLP.from_sequential(models.reward.net), norm.reward_std, norm.reward_mean,
                    loss_terms, chunk)
 
@@ -144,15 +150,19 @@ class FusedHeadsLoss:
         """Loss (c,) of one chunk z (c, H, D); adds its gradient into ``grad`` (c, H, D) in place."""
         c, H, D = z.shape
         prev = [z_obs.expand(c, D)] + [z[:, i - 1] for i in range(1, H)]
-        feas = [self.feasibility[k].forward(pair_features(prev[i], z[:, i])) for i, k in enumerate(tools)]
+        pairs = [pair_features(prev[i], z[:, i]) for i in range(H)]
+        feas = [[m.forward(pairs[i]) for m in self.feasibility[k]] for i, k in enumerate(tools)]  # [H][M]
         rew = self.reward.forward(pair_features(z[:, -1], z_goal.expand(c, D)))
-        logits = torch.cat([f[0] for f in feas], dim=1).requires_grad_(True)   # (c, H)
+        # (c, H, M); F = the members' mean probability (M = 1: sigmoid(logit), the mean is exact)
+        logits = torch.stack([torch.cat([o[0] for o in members], dim=1) for members in feas], dim=1)
+        logits.requires_grad_(True)
         r_std = rew[0][:, 0].clone().requires_grad_(True)                        # (c,)
         with torch.enable_grad():
-            loss = self.loss_terms(torch.sigmoid(logits), r_std * self.reward_scale + self.reward_shift)
+            loss = self.loss_terms(torch.sigmoid(logits).mean(-1), r_std * self.reward_scale + self.reward_shift)
             g_logits, g_r = torch.autograd.grad(loss.sum(), (logits, r_std))
         for i, k in enumerate(tools):
-            g_t, g_g = _unpair(self.feasibility[k].input_grad(g_logits[:, i:i + 1], feas[i][1]), D)
+            g_pair = sum(m.input_grad(g_logits[:, i, j:j + 1], feas[i][j][1]) for j, m in enumerate(self.feasibility[k]))
+            g_t, g_g = _unpair(g_pair, D)
             grad[:, i] += g_g
             if i > 0:
                 grad[:, i - 1] += g_t

@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-ensemble", type=int, default=d.policy_ensemble,
                    help="members per skill policy, trained side by side and averaged at run time; steadies "
                         f"a skill against the training seed's luck (default {d.policy_ensemble}: one policy, the reference's)")
+    p.add_argument("--feasibility-ensemble", type=int, default=d.feasibility_ensemble,
+                   help="members per feasibility head, trained side by side and averaged (probabilities); steadies "
+                        f"the planner's tool-sequence choice against the training seed (default {d.feasibility_ensemble}: one head)")
     p.add_argument("--policy-shift", type=int, default=d.policy_shift,
                    help="random-shift augmentation of the policies' training images (skill policies and BC), "
                         "pixels per axis; observation and goal move together. Hurt LiftSpread's spatula, whose goal "
@@ -116,6 +119,7 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         vae_beta=a.vae_beta, vae_init=a.vae_init, batch_size=a.batch_size, lr=a.lr,
         n_buffer_neg=a.n_buffer_neg, n_random_neg=a.n_random_neg, head_hidden=a.head_hidden,
         policy_strides=a.policy_strides, policy_ensemble=a.policy_ensemble,
+        feasibility_ensemble=a.feasibility_ensemble,
         policy_shift=a.policy_shift, policy_weight_decay=a.policy_weight_decay, goal_recon_p=a.goal_recon_p,
         reward_relabel_p=a.reward_relabel_p, feas_after_reset_p=a.feas_after_reset_p,
         n_cross_tool_neg=a.n_cross_tool_neg, n_mined_neg=a.n_mined_neg, mined_steps=a.mined_steps,

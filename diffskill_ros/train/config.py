@@ -76,6 +76,9 @@ class TrainConfig:
         policy_ensemble: members per skill policy, trained side by side on the same batches
             and averaged at run time (1: the reference's single policy). Shapes only the skills
             stage: a run continued with 'bc' keeps the count its skills were trained with.
+        feasibility_ensemble: members per feasibility head, trained side by side on the same
+            batches (each on its own loss and best epoch) and averaged as probabilities; the
+            planner and the mined negatives see the mean (1: the reference's single head).
         policy_shift: random-shift augmentation of the policies' training images (skill
             policies and BC), pixels per axis (``train.augment.random_shift``: observation and
             goal move together; not in the reference). 0 = off.
@@ -126,6 +129,7 @@ class TrainConfig:
     head_hidden: tuple[int, ...] = (256, 256, 256)
     policy_strides: tuple[int, ...] = (2, 2, 2, 1)
     policy_ensemble: int = 1
+    feasibility_ensemble: int = 1
     policy_shift: int = 0
     policy_weight_decay: float = 0.0
     max_trajectories: int | None = None
@@ -140,7 +144,7 @@ class TrainConfig:
         for name in ("vae_epochs", "skill_epochs", "bc_epochs"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("vae_batch_size", "batch_size", "num_threads", "policy_ensemble"):
+        for name in ("vae_batch_size", "batch_size", "num_threads", "policy_ensemble", "feasibility_ensemble"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_buffer_neg < 0 or self.n_random_neg < 0 or self.n_buffer_neg + self.n_random_neg == 0:

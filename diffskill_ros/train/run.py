@@ -51,7 +51,7 @@ def model_config_for(ds: DemoDataset, cfg: TrainConfig) -> SkillModelsConfig:
         action_slices=tuple(ds.action_slices[t] for t in ds.action_tools), vae=vae,
         head=HeadConfig(latent_dim=vae.latent_dim, hidden=tuple(cfg.head_hidden)),
         policy=PolicyConfig(action_dim=1, image_size=size, conv_strides=tuple(cfg.policy_strides)),
-        policy_ensemble=cfg.policy_ensemble)
+        policy_ensemble=cfg.policy_ensemble, feasibility_ensemble=cfg.feasibility_ensemble)
 
 
 def warm_start_vae(models: SkillModels, source: str | os.PathLike) -> dict[str, Any]:
@@ -82,7 +82,7 @@ def _stored_vae_beta(run: Path) -> float | None:
 
 
 def _with_stored_skill_shapes(run: Path, mcfg: SkillModelsConfig) -> SkillModelsConfig:
-    """``mcfg`` with the head and policy architecture and the member count of the run's
+    """``mcfg`` with the head and policy architecture and the member counts of the run's
     checkpoint.json (``mcfg``'s own where it names none or does not parse): what only the skills
     stage shapes, so a continuation loads the stored VAE whatever the skills are retrained as,
     and a 'bc' continuation keeps the skills it has."""
@@ -90,7 +90,8 @@ def _with_stored_skill_shapes(run: Path, mcfg: SkillModelsConfig) -> SkillModels
         stored = from_dict(SkillModelsConfig, read_checkpoint_info(run)["config"])
     except (KeyError, TypeError, ValueError, AttributeError):
         return mcfg
-    return dataclasses.replace(mcfg, head=stored.head, policy=stored.policy, policy_ensemble=stored.policy_ensemble)
+    return dataclasses.replace(mcfg, head=stored.head, policy=stored.policy, policy_ensemble=stored.policy_ensemble,
+                               feasibility_ensemble=stored.feasibility_ensemble)
 
 
 def _stage_configs(run: Path) -> dict[str, Any]:

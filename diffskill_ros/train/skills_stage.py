@@ -17,6 +17,7 @@ import torch
 from torch.nn import functional as F
 from tqdm import tqdm
 
+from diffskill_ros.models.heads import FeasibilityEnsemble
 from diffskill_ros.models.latent_prior import LatentPrior
 from diffskill_ros.models.policy import policy_members
 from diffskill_ros.models.skill_set import SkillModels
@@ -125,11 +126,19 @@ def policy_unit_losses(models: SkillModels, data: PreparedData, tool: int, pb: P
     return {f"policies.{tool}.members.{m}": pair for m, pair in enumerate(per)}
 
 
-def feasibility_loss(models: SkillModels, tool: int, z_t: torch.Tensor, z_g: torch.Tensor, label: torch.Tensor,
-                     weight: torch.Tensor) -> torch.Tensor:
-    """Balanced (weights sum to 1) binary cross-entropy of f_tool on latent pairs."""
-    logits = models.feasibility[tool].logits(z_t, z_g)
-    return (F.binary_cross_entropy_with_logits(logits, label, reduction="none") * weight).sum()
+def feasibility_unit_losses(models: SkillModels, tool: int, z_t: torch.Tensor, z_g: torch.Tensor,
+                            label: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Balanced (weights sum to 1) binary cross-entropy of f_tool on latent pairs, per unit whose
+    weights are selected: ``feasibility.k`` for a single head, ``feasibility.k.members.m`` for an
+    ensemble's members (each trained on its own loss, as the policies' members)."""
+    head = models.feasibility[tool]
+
+    def bce(logits: torch.Tensor) -> torch.Tensor:
+        return (F.binary_cross_entropy_with_logits(logits, label, reduction="none") * weight).sum()
+
+    if not isinstance(head, FeasibilityEnsemble):
+        return {f"feasibility.{tool}": bce(head.logits(z_t, z_g))}
+    return {f"feasibility.{tool}.members.{m}": bce(lg) for m, lg in enumerate(head.member_logits(z_t, z_g))}
 
 
 class _Sampler:
@@ -216,11 +225,12 @@ class _Sampler:
 
 def _step_losses(models: SkillModels, data: PreparedData, s: _Sampler, batches: dict, cfg: TrainConfig
                  ) -> tuple[dict, dict]:
-    """(losses by name, summed into the total; {policy parameter prefix: its (action, done)
-    losses}, whose weights are selected each on its own: ``policies.k`` for a single policy,
-    ``policies.k.members.m`` for an ensemble's members)."""
+    """(losses by name, summed into the total; {parameter prefix: its loss terms}, whose weights
+    are selected each on its own by their sum: ``policies.k`` (action, done) for a single policy,
+    ``policies.k.members.m`` for an ensemble's members, and ``feasibility.k.members.m``
+    (feasibility,) for an ensemble head's; a single head is selected by ``feas_k``)."""
     out: dict[str, torch.Tensor] = {}
-    units: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+    units: dict[str, tuple[torch.Tensor, ...]] = {}
     for k in range(data.ds.n_tools):
         per_unit = policy_unit_losses(models, data, k, *batches[f"pol{k}"],
                                       shift=cfg.policy_shift if models.training else 0)
@@ -228,7 +238,12 @@ def _step_losses(models: SkillModels, data: PreparedData, s: _Sampler, batches: 
         out[f"action_{k}"] = torch.stack([la for la, _ in per_unit.values()]).mean()
         out[f"done_{k}"] = torch.stack([ld for _, ld in per_unit.values()]).mean()
         z_t, z_g = batches[f"feas{k}"]
-        out[f"feas_{k}"] = feasibility_loss(models, k, z_t, z_g, s.label, s.weight)
+        per_head = feasibility_unit_losses(models, k, z_t, z_g, s.label, s.weight)
+        if len(per_head) == 1:
+            out[f"feas_{k}"] = next(iter(per_head.values()))
+        else:
+            out[f"feas_{k}"] = torch.stack(list(per_head.values())).mean()
+            units.update({u: (v,) for u, v in per_head.items()})
     z_t, z_g, r = batches["reward"]
     out["reward"] = F.mse_loss(models.reward(z_t, z_g), r)
     return out, units
@@ -313,8 +328,9 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
     params = [p for n, p in models.named_parameters() if n.startswith(("policies.", "feasibility.", "reward."))]
     opt = adam_with_policy_decay(params, cfg.lr, cfg.policy_weight_decay, models.policies.parameters())
     # Best weights by validation loss per module; the policies' units (a policy, or each member of
-    # an ensemble) come from _step_losses.
-    modules = {**{f"feasibility.{k}": (f"feas_{k}",) for k in range(K)}, "reward": ("reward",)}
+    # an ensemble) and an ensemble head's members come from _step_losses.
+    modules = {**{f"feasibility.{k}": (f"feas_{k}",) for k in range(K)
+                  if not isinstance(models.feasibility[k], FeasibilityEnsemble)}, "reward": ("reward",)}
     best = {m: float("inf") for m in modules}
     best_state = copy.deepcopy(models.state_dict())
     n_train_tr = max(int(data.index.horizon[t].sum()) for t in train_s.tool_trajs)
@@ -347,7 +363,7 @@ def train_skills(models: SkillModels, data: PreparedData, cfg: TrainConfig, logg
         logger.log("skills", epoch, "val", val)
         state = models.state_dict()
         by_module = {mod: sum(val[n] for n in names) for mod, names in modules.items()}
-        by_module.update({mod: float(la) + float(ld) for mod, (la, ld) in units_t.items()})
+        by_module.update({mod: sum(float(t) for t in terms) for mod, terms in units_t.items()})
         for mod, v in by_module.items():
             if v < best.setdefault(mod, float("inf")):
                 best[mod] = v
