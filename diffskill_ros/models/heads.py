@@ -69,9 +69,11 @@ class FeasibilityEnsemble(nn.Module):
     Which tool sequence the planner picks rests on the feasibility heads' calibration, and that is
     a draw over training seeds: two CutRearrange skills stages that differ only in the seed plan
     knife, gripper, gripper on 18 and on 8 of 20 test configurations (docs/RESULTS.md, session 39;
-    the second seed's knife head gives its own demos 0.50 where the first gives 0.75). Averaging
-    members' probabilities (not their logits: a mean of calibrated probabilities stays one)
-    steadies it, at M times the planner's feasibility cost.
+    the second seed's knife head gives its own demos 0.50 where the first gives 0.75). Members'
+    probabilities are averaged (not their logits: a mean of calibrated probabilities stays one),
+    at M times the planner's feasibility cost. Measured there, 3 members did not fix the second
+    seed's choice (gripper x 3 on 10 of 20 instead of 11): its members share the bias, and an
+    average removes only the spread between members.
 
     forward: (z_t (B, dimz), z_g (B, dimz)) -> mean member probability (B,) in [0, 1];
     :meth:`logits` is its logit, computed stably from the members' log-sigmoids.
