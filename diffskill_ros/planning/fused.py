@@ -161,7 +161,10 @@ class FusedHeadsLoss:
             loss = self.loss_terms(torch.sigmoid(logits).mean(-1), r_std * self.reward_scale + self.reward_shift)
             g_logits, g_r = torch.autograd.grad(loss.sum(), (logits, r_std))
         for i, k in enumerate(tools):
-            g_pair = sum(m.input_grad(g_logits[:, i, j:j + 1], feas[i][j][1]) for j, m in enumerate(self.feasibility[k]))
+            members = self.feasibility[k]
+            g_pair = members[0].input_grad(g_logits[:, i, 0:1], feas[i][0][1])
+            for j in range(1, len(members)):  # an ensemble head: the members' gradients add up
+                g_pair += members[j].input_grad(g_logits[:, i, j:j + 1], feas[i][j][1])
             g_t, g_g = _unpair(g_pair, D)
             grad[:, i] += g_g
             if i > 0:
