@@ -7,6 +7,12 @@ from dataclasses import dataclass
 STAGES = ("vae", "skills", "bc", "all")
 
 
+def check_weight_decay(name: str, value: float) -> None:
+    """Raise ValueError unless ``value`` is a finite number >= 0 (NaN fails too)."""
+    if not 0.0 <= value < float("inf"):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Offline training of a task's models (reference section 4 numbers unless noted).
@@ -153,8 +159,7 @@ class TrainConfig:
             raise ValueError(f"vae_beta must be >= 0, got {self.vae_beta}")
         if not 0 <= self.policy_shift < 32:
             raise ValueError(f"policy_shift must be in [0, 32) pixels, got {self.policy_shift}")
-        if not 0.0 <= self.policy_weight_decay < float("inf"):
-            raise ValueError(f"policy_weight_decay must be a finite number >= 0, got {self.policy_weight_decay}")
+        check_weight_decay("policy_weight_decay", self.policy_weight_decay)
         if self.n_cross_tool_neg < 0:
             raise ValueError(f"n_cross_tool_neg must be >= 0, got {self.n_cross_tool_neg}")
         if self.n_mined_neg < 0 or self.mined_steps < 1 or self.mined_lr <= 0:

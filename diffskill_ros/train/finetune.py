@@ -90,8 +90,9 @@ class FinetuneConfig:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1): the held-out demos pick the epoch; got {self.val_fraction}")
-        if self.policy_weight_decay is not None and not 0.0 <= self.policy_weight_decay < float("inf"):
-            raise ValueError(f"policy_weight_decay must be a finite number >= 0, got {self.policy_weight_decay}")
+        if self.policy_weight_decay is not None:
+            from diffskill_ros.train.config import check_weight_decay
+            check_weight_decay("policy_weight_decay", self.policy_weight_decay)
         for name in ("hindsight_p", "goal_recon_p"):
             v = getattr(self, name)
             if v is not None and not 0.0 <= v <= 1.0:

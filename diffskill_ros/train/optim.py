@@ -14,6 +14,8 @@ from typing import Iterable
 
 import torch
 
+from diffskill_ros.train.config import check_weight_decay
+
 
 def adam_with_policy_decay(params: Iterable[torch.nn.Parameter], lr: float, weight_decay: float = 0.0,
                            policy_params: Iterable[torch.nn.Parameter] = ()) -> torch.optim.Optimizer:
@@ -30,8 +32,7 @@ def adam_with_policy_decay(params: Iterable[torch.nn.Parameter], lr: float, weig
         ValueError: a negative or non-finite ``weight_decay``, or a policy parameter not in ``params``.
     """
     params = list(params)
-    if not weight_decay >= 0 or weight_decay == float("inf"):
-        raise ValueError(f"weight_decay must be a finite number >= 0, got {weight_decay}")
+    check_weight_decay("weight_decay", weight_decay)
     if weight_decay == 0:
         return torch.optim.Adam(params, lr=lr)
     ids = {id(p) for p in params}
