@@ -69,6 +69,24 @@ def test_a_float16_bundle_and_its_fine_tune_share_plans(base, tmp_path):
     assert a.plan_fingerprint() != EvalConfig(models=str(base / "run")).plan_fingerprint()  # rounded heads
 
 
+def test_a_bundle_saved_before_feasibility_ensembles_and_its_fine_tune_share_plans(base, tmp_path):
+    """A bundle whose checkpoint predates ``feasibility_ensemble`` (one member, the key absent) and
+    its fine-tune, which records the key, plan alike; a real ensemble does not."""
+    import shutil
+    old = tmp_path / "old"
+    shutil.copytree(base / "run", old)
+    doc = json.loads((old / "checkpoint.json").read_text())
+    assert doc["config"].pop("feasibility_ensemble") == 1
+    (old / "checkpoint.json").write_text(json.dumps(doc))
+    finetune_policies(base / "new", tmp_path / "ft", FinetuneConfig(init=str(old), epochs=1, progress=False))
+    assert json.loads((tmp_path / "ft" / "checkpoint.json").read_text())["config"]["feasibility_ensemble"] == 1
+    a, b = EvalConfig(models=str(old)), EvalConfig(models=str(tmp_path / "ft"))
+    assert a.plan_fingerprint() == b.plan_fingerprint() and a.fingerprint() != b.fingerprint()
+    doc["config"]["feasibility_ensemble"] = 3
+    (old / "checkpoint.json").write_text(json.dumps(doc))
+    assert EvalConfig(models=str(old)).plan_fingerprint() != b.plan_fingerprint()
+
+
 def test_heads_change_the_plan_fingerprint(base, tmp_path):
     import shutil
 
