@@ -10,10 +10,6 @@ from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig, bundle_
 #: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).
 _PLANNER_DEFAULTS_BEFORE_THEY_EXISTED = {"objective": "product", "rerank": 0, "last_subgoal": "decoded",
                                          "latent_prior": "standard"}
-#: model config keys added after models were saved without them, with the value those models have:
-#: hashed only when they differ, so a fine-tune written by newer code (which records the key) keeps
-#: the plans and episodes of the older bundle it started from
-_MODEL_DEFAULTS_BEFORE_THEY_EXISTED = {"feasibility_ensemble": 1}
 
 MAIN_METHODS = ("diffskill", "trajopt_oracle", "bc", "sac", "td3")
 ABLATION_METHODS = ("single_tool_a", "single_tool_b", "no_discrete_planning", "direct_execution_random",
@@ -181,7 +177,11 @@ class EvalConfig:
                 d["models"] = {"config": {k: v for k, v in c.get("config", {}).items() if k != "bc" or "bc" in parts},
                                "normalization": c.get("normalization"),
                                "weights": {p: c.get("weights", {}).get(p) for p in parts}}
-                for k, before in _MODEL_DEFAULTS_BEFORE_THEY_EXISTED.items():
+                # model config keys added later are hashed only where they differ from what models
+                # saved without them have, so a fine-tune written by newer code (which records the
+                # key) keeps the plans and episodes of the older bundle it started from
+                from diffskill_ros.models.checkpoint import CONFIG_DEFAULTS_BEFORE_THEY_EXISTED
+                for k, before in CONFIG_DEFAULTS_BEFORE_THEY_EXISTED.items():
                     if d["models"]["config"].get(k, before) == before:
                         d["models"]["config"].pop(k, None)
                 if plan_only:  # a plan depends on the VAE and the heads, not on the policies

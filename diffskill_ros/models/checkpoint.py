@@ -131,6 +131,10 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
     return meta_path
 
 
+#: model config keys added after models were saved without them, with the value those models have
+#: (one member): readers treat an absent key as this value
+CONFIG_DEFAULTS_BEFORE_THEY_EXISTED = {"policy_ensemble": 1, "feasibility_ensemble": 1}
+
 # The config fields that shape each part's weights (the VAE's KL weight is a training setting).
 _PART_SHAPE = {"vae": ("task", "vae"),
                "skills": ("task", "action_tools", "action_slices", "head", "policy", "policy_ensemble",
@@ -139,9 +143,9 @@ _PART_SHAPE = {"vae": ("task", "vae"),
 
 
 def _part_shape(config: dict[str, Any], part: str) -> dict[str, Any]:
-    """The fields of a stored model config that shape ``part``; configs stored before
-    ``policy_ensemble`` or ``feasibility_ensemble`` existed had one member."""
-    out = {k: config.get(k, 1 if k in ("policy_ensemble", "feasibility_ensemble") else None) for k in _PART_SHAPE[part]}
+    """The fields of a stored model config that shape ``part`` (absent ones as
+    :data:`CONFIG_DEFAULTS_BEFORE_THEY_EXISTED`)."""
+    out = {k: config.get(k, CONFIG_DEFAULTS_BEFORE_THEY_EXISTED.get(k)) for k in _PART_SHAPE[part]}
     if isinstance(out.get("vae"), dict):
         out["vae"] = {k: v for k, v in out["vae"].items() if k != "beta"}
     return out
