@@ -174,16 +174,13 @@ class EvalConfig:
         if parts and ckpt.exists():
             try:
                 c = json.loads(ckpt.read_text())
-                d["models"] = {"config": {k: v for k, v in c.get("config", {}).items() if k != "bc" or "bc" in parts},
+                from diffskill_ros.models.checkpoint import config_without_old_defaults
+                # keys added later are hashed only where they differ from what older models have, so
+                # a fine-tune written by newer code keeps the plans of the older bundle it started from
+                config = config_without_old_defaults(c.get("config", {}))
+                d["models"] = {"config": {k: v for k, v in config.items() if k != "bc" or "bc" in parts},
                                "normalization": c.get("normalization"),
                                "weights": {p: c.get("weights", {}).get(p) for p in parts}}
-                # model config keys added later are hashed only where they differ from what models
-                # saved without them have, so a fine-tune written by newer code (which records the
-                # key) keeps the plans and episodes of the older bundle it started from
-                from diffskill_ros.models.checkpoint import CONFIG_DEFAULTS_BEFORE_THEY_EXISTED
-                for k, before in CONFIG_DEFAULTS_BEFORE_THEY_EXISTED.items():
-                    if d["models"]["config"].get(k, before) == before:
-                        d["models"]["config"].pop(k, None)
                 if plan_only:  # a plan depends on the VAE and the heads, not on the policies
                     from diffskill_ros.models.checkpoint import planning_weights_digest
                     for k in ("policy", "policy_ensemble"):

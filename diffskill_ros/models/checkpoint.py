@@ -135,6 +135,14 @@ def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iter
 #: (one member): readers treat an absent key as this value
 CONFIG_DEFAULTS_BEFORE_THEY_EXISTED = {"policy_ensemble": 1, "feasibility_ensemble": 1}
 
+
+def config_without_old_defaults(config: dict[str, Any]) -> dict[str, Any]:
+    """A stored model config less the keys that hold :data:`CONFIG_DEFAULTS_BEFORE_THEY_EXISTED`'s
+    value: the config as models saved before those keys would have it, so a config written by
+    newer code (which records them) and an older one of the same models compare equal."""
+    return {k: v for k, v in config.items()
+            if k not in CONFIG_DEFAULTS_BEFORE_THEY_EXISTED or v != CONFIG_DEFAULTS_BEFORE_THEY_EXISTED[k]}
+
 # The config fields that shape each part's weights (the VAE's KL weight is a training setting).
 _PART_SHAPE = {"vae": ("task", "vae"),
                "skills": ("task", "action_tools", "action_slices", "head", "policy", "policy_ensemble",
