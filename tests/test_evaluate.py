@@ -169,6 +169,9 @@ def test_fingerprint_follows_the_weights_a_method_loads(tiny_models, tmp_path):
     ckpt["weights"]["skills"] = "1" * 64
     (models / "checkpoint.json").write_text(json.dumps(ckpt))
     assert ds.fingerprint() != before[0]
+    # the last skill's own step budget: another result from the same plan
+    longer = dataclasses.replace(ds, executor=dataclasses.replace(ds.executor, last_max_steps=70))
+    assert longer.fingerprint() != ds.fingerprint() and longer.plan_fingerprint() == ds.plan_fingerprint()
 
 
 def test_the_models_planner_json_sets_the_auto_objective(tiny_models, tmp_path):

@@ -135,6 +135,14 @@ def test_executor_commands():
     assert never.skill_steps == [3, 3]
     with pytest.raises(ValueError, match="done_threshold"):
         ExecutorConfig(done_threshold=0.0)
+    # a budget of its own for the last skill; the earlier ones keep max_steps
+    last = SkillExecutor(lambda tool, obs, goal: (np.zeros(4), 0.0), [1, 0, 1], goals + goals[:1], 4,
+                         ExecutorConfig(max_steps=3, zero_steps=0, last_max_steps=5))
+    while not last.finished:
+        last.next(torch.zeros((1, 4, 2, 2)) if last.needs_observation else None)
+    assert last.skill_steps == [3, 3, 5]
+    with pytest.raises(ValueError, match="last_max_steps"):
+        ExecutorConfig(last_max_steps=-1)
 
 
 def test_benches_smoke():

@@ -7,9 +7,11 @@ from pathlib import Path
 
 from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig, bundle_auto, resolve_dtype
 
-#: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).
 _PLANNER_DEFAULTS_BEFORE_THEY_EXISTED = {"objective": "product", "rerank": 0, "last_subgoal": "decoded",
                                          "latent_prior": "standard"}
+_EXECUTOR_DEFAULTS_BEFORE_THEY_EXISTED = {"last_max_steps": 0}
+
+#: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).
 
 MAIN_METHODS = ("diffskill", "trajopt_oracle", "bc", "sac", "td3")
 ABLATION_METHODS = ("single_tool_a", "single_tool_b", "no_discrete_planning", "direct_execution_random",
@@ -162,6 +164,9 @@ class EvalConfig:
         for k, before in _PLANNER_DEFAULTS_BEFORE_THEY_EXISTED.items():
             if d["planner"].get(k) == before:
                 d["planner"].pop(k)
+        for k, before in _EXECUTOR_DEFAULTS_BEFORE_THEY_EXISTED.items():
+            if "executor" in d and d["executor"].get(k) == before:
+                d["executor"].pop(k)
         # how the gradient is computed (fused or autograd) is not a setting of the result: the same
         # loss, equal up to float rounding, like the thread count (which is not hashed either)
         d["planner"].pop("fused", None)

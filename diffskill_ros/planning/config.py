@@ -186,15 +186,25 @@ class ExecutorConfig:
             ``max_steps`` (the done head's labels mark the demo's best remaining frame, which for
             LiftSpread's spatula is often the dough still held over the board, and the reset
             after the skill drops it; docs/RESULTS.md, session 16).
+        last_max_steps: policy steps of the plan's last skill at most; 0 = ``max_steps``. Nothing
+            follows the last skill, so a longer budget there cannot carry the dough past a later
+            subgoal (CutRearrange's second gripper still carries at step 50; docs/RESULTS.md,
+            sessions 40-41).
     """
 
     max_steps: int = 50
     zero_steps: int = 10
     done_threshold: float = 0.5
+    last_max_steps: int = 0
 
     def __post_init__(self) -> None:
-        if self.max_steps < 1 or self.zero_steps < 0 or not self.done_threshold > 0.0:
-            raise ValueError(f"need max_steps >= 1, zero_steps >= 0, done_threshold > 0; got {self}")
+        if self.max_steps < 1 or self.zero_steps < 0 or not self.done_threshold > 0.0 or self.last_max_steps < 0:
+            raise ValueError(f"need max_steps >= 1, zero_steps >= 0, done_threshold > 0, last_max_steps >= 0; "
+                             f"got {self}")
+
+    def steps_of(self, skill: int, n_skills: int) -> int:
+        """Policy step budget of skill ``skill`` (0-based) of a plan of ``n_skills``."""
+        return self.last_max_steps if self.last_max_steps and skill == n_skills - 1 else self.max_steps
 
 
 def native_bf16() -> bool:

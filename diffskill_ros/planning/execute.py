@@ -5,7 +5,7 @@
 same order. Per skill i (reference compose_skills.execute, with the reset moved before the
 settling steps so every skill starts with the tools at their start poses):
 
-1. ``act``: up to T policy steps toward the decoded subgoal; the skill ends early when the done
+1. ``act``: up to T policy steps (``ExecutorConfig.steps_of``) toward the decoded subgoal; the skill ends early when the done
    probability reaches the threshold, never on its first step (the done check runs on the current
    observation, before acting);
 2. ``reset_tools``: every tool back to its start pose (teleport, ``DoughEnv.reset_tools`` /
@@ -96,7 +96,8 @@ class SkillExecutor:
         while not self.finished:
             k = self.tools[self.skill]
             if self.phase == "act":
-                if self.step < cfg.max_steps:
+                limit = cfg.steps_of(self.skill, len(self.tools))
+                if self.step < limit:
                     if obs is None:
                         raise ValueError("the next command is a policy step: pass the current observation")
                     t0 = time.perf_counter()
@@ -105,7 +106,7 @@ class SkillExecutor:
                     if not (self.step > 0 and done >= cfg.done_threshold):
                         self.step += 1
                         cmd = Command("act", self.skill, k, np.asarray(action, np.float64), done, self.step - 1)
-                        if self.step >= cfg.max_steps:
+                        if self.step >= limit:
                             self._end_skill()
                         return cmd
                 self._end_skill()
