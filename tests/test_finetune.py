@@ -155,3 +155,19 @@ def test_policy_weight_decay_shrinks_the_fine_tuned_policy_and_is_recorded(base,
     assert hist[0]["policy_weight_decay"] == 0.0 and hist[1]["policy_weight_decay"] == 5.0
     with pytest.raises(ValueError, match="policy_weight_decay"):
         FinetuneConfig(init="x", policy_weight_decay=-1.0)
+
+
+def test_the_cli_sets_the_image_shift_and_reconstructed_goals_of_the_fine_tune(base, tmp_path, capsys):
+    """``--policy-shift`` / ``--goal-recon-p`` override the trained settings (0 here), which are
+    the defaults; both are kept in the run's fine-tune history, and a negative shift is refused."""
+    args = ["--init", str(base / "run"), "--data", str(base / "new"), "--tools", "rolling_pin", "--epochs", "1",
+            "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "plain")]) == 0
+    assert main(args + ["--out", str(tmp_path / "aug"), "--policy-shift", "2", "--goal-recon-p", "0.5"]) == 0
+    capsys.readouterr()
+    hist = [json.loads((tmp_path / r / "checkpoint.json").read_text())["extra"]["finetunes"][-1]["config"]
+            for r in ("plain", "aug")]
+    assert (hist[0]["policy_shift"], hist[0]["goal_recon_p"]) == (0, 0.0)
+    assert (hist[1]["policy_shift"], hist[1]["goal_recon_p"]) == (2, 0.5)
+    with pytest.raises(ValueError, match="policy_shift"):
+        FinetuneConfig(init="x", policy_shift=-1)

@@ -90,6 +90,8 @@ class FinetuneConfig:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1): the held-out demos pick the epoch; got {self.val_fraction}")
+        if self.policy_shift is not None and self.policy_shift < 0:
+            raise ValueError(f"policy_shift must be >= 0 pixels, got {self.policy_shift}")
         if self.policy_weight_decay is not None:
             from diffskill_ros.train.config import check_weight_decay
             check_weight_decay("policy_weight_decay", self.policy_weight_decay)
@@ -303,6 +305,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default {d.lr})")
     p.add_argument("--batch-size", type=int, default=None, help="policy batch (default: as the models were trained)")
     p.add_argument("--hindsight-p", type=float, default=None, help="goal relabelling probability (default: as trained)")
+    p.add_argument("--policy-shift", type=int, default=None, metavar="PX",
+                   help="random-shift augmentation of the policies' training images, pixels (default: as trained)")
+    p.add_argument("--goal-recon-p", type=float, default=None,
+                   help="share of training goals replaced by their VAE reconstruction (default: as trained)")
     p.add_argument("--policy-weight-decay", type=float, default=None,
                    help="decoupled (AdamW) weight decay on the policies' conv and linear weights (default: as trained)")
     p.add_argument("--val-fraction", type=float, default=d.val_fraction,
@@ -319,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     from diffskill_ros.models.checkpoint import CheckpointError
     try:
         cfg = FinetuneConfig(init=a.init, tools=tuple(a.tools), epochs=a.epochs, lr=a.lr, batch_size=a.batch_size,
-                             hindsight_p=a.hindsight_p,
+                             hindsight_p=a.hindsight_p, policy_shift=a.policy_shift, goal_recon_p=a.goal_recon_p,
                              policy_weight_decay=a.policy_weight_decay, val_fraction=a.val_fraction, seed=a.seed,
                              num_threads=a.threads, progress=not a.no_progress)
         metrics = finetune_policies(a.data, a.out, cfg)
