@@ -41,6 +41,12 @@
 # members, planner-mined negatives, the log planner; CONFIGS and EXTRA_DEMOS then do not apply to
 # LiftSpread; "generic": the steps every other task runs).
 #
+# CUTREARRANGE_RECIPE (s39, the default: the bundle of models/CutRearrange/README.md, i.e. 190 demos
+# by stage plus 80 gripper policy chains from the session-37 bundle's plans (commit 97919df, taken
+# with git archive, as is its VAE for the warm start), 3-member policies, ~4 h on 2 cores; "generic":
+# the steps every other task runs, with CutRearrange's flags below and a fresh VAE).
+# DRY_RUN=1 prints the s39 recipe's commands instead of running them.
+#
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
 set -euo pipefail
@@ -62,7 +68,47 @@ GEN_ARGS=()
 EPOCH_ARGS=()
 [ -n "${EPOCHS:-}" ] && EPOCH_ARGS=(--epochs "$EPOCHS")
 
+# run CMD...: run it, or print it (shell-quoted) with DRY_RUN=1
+run() {
+  if [ "${DRY_RUN:-0}" = "1" ]; then printf '%q ' "$@"; echo; else "$@"; fi
+}
+
+# CutRearrange's s39 recipe (models/CutRearrange/README.md, docs/RESULTS.md sessions 37-39)
+cutrearrange_s39() {
+  local data="data/CutRearrange_cpu" run="runs/CutRearrange_bundled" s37
+  s37=$(mktemp -d)
+  run git archive 97919df models/CutRearrange -o "$s37/s37.tar"   # the session-37 bundle
+  run tar -x -C "$s37" -f "$s37/s37.tar"
+  local G=(python -m diffskill_ros.generate --task CutRearrange --split train --profile cpu --preset "$PRESET"
+           --workers "$WORKERS" --no-progress)
+  run "${G[@]}" --out "$data" --configs 40 --tools knife --stages uncut
+  run "${G[@]}" --out "$data" --configs 90 --tools gripper --stages one_moved
+  run "${G[@]}" --out "$data" --configs 60 --tools gripper --stages cut
+  # the gripper's policy chains: from where the session-37 bundle's plan leaves the dough after its
+  # knife (toward one piece moved) and after its first gripper skill (toward both moved)
+  local C=("${G[@]}" --skill-opt gripper:side_restarts=1 --after-policy "$s37/models/CutRearrange")
+  run "${C[@]}" --out "${data}_chains1" --configs 40 --stages uncut --tools gripper --after knife --goal-stage one_moved
+  run "${C[@]}" --out "${data}_chains2" --configs 40 --stages cut --tools gripper --after gripper --goal-stage both_moved
+  local T=(python -m diffskill_ros.train --data "$data" "${data}_chains1" "${data}_chains2" --out "$run"
+           --threads "$THREADS" --no-progress --no-tensorboard
+           --skill-by-stage uncut=knife cut=gripper one_moved=gripper)
+  run "${T[@]}" --stage vae --vae-beta 0.02 --vae-init "$s37/models/CutRearrange" --vae-epochs 10
+  run "${T[@]}" --stage skills --reward-relabel-p 0.5 --feas-after-reset-p 0.5 --n-cross-tool-neg 256 \
+    --n-mined-neg 256 --policy-ensemble 3
+  run "${T[@]}" --stage bc
+  run python -m diffskill_ros.models.export --run "$run" --out models/CutRearrange --half skills bc \
+    --planner '{"objective": "log", "latent_prior": "data", "rerank": 10}'
+  run python -m diffskill_ros.evaluate --task CutRearrange --method diffskill --configs "$EVAL_CONFIGS" \
+    --models models/CutRearrange --out out/eval --threads "$THREADS"
+  rm -rf "$s37"
+}
+
 for task in "${TASKS[@]}"; do
+  if [ "$task" = "CutRearrange" ] && [ "${SYNTHETIC:-0}" != "1" ] && [ "${CUTREARRANGE_RECIPE:-s39}" = "s39" ]; then
+    cutrearrange_s39
+    continue
+  fi
+  [ "${DRY_RUN:-0}" = "1" ] && { echo "DRY_RUN applies to CutRearrange's s39 recipe only" >&2; exit 2; }
   data="data/${task}_cpu"
   run="runs/${task}_bundled"
   # LiftSpread's own recipe (LIFTSPREAD_RECIPE=s29): its demos (step 1) and training flags (step 2)

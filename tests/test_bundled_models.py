@@ -70,3 +70,32 @@ def test_bench_takes_the_task_from_the_models_and_names_a_mismatch(capsys):
     with pytest.raises(SystemExit) as e:
         main(["policy", "--task", "LiftSpread", "--models", d])
     assert e.value.code == 2 and "holds CutRearrange models" in capsys.readouterr().err
+
+
+def test_the_cutrearrange_recipe_of_train_bundled_is_its_readmes():
+    """``DRY_RUN=1 bash scripts/train_bundled.sh CutRearrange`` prints the s39 recipe: the demos by
+    stage, the gripper's two chain sets from the session-37 bundle (a commit this repository holds),
+    3-member policies, the float16 export with the README's planner settings."""
+    import subprocess
+    env = {**__import__("os").environ, "DRY_RUN": "1", "THREADS": "2"}
+    out = subprocess.run(["bash", "scripts/train_bundled.sh", "CutRearrange"], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    gen = [ln for ln in lines if "diffskill_ros.generate" in ln]
+    assert [ln.split("--stages ")[1].split()[0] for ln in gen] == ["uncut", "one_moved", "cut", "uncut", "cut"]
+    assert all("--after-policy" in ln and "side_restarts=1" in ln for ln in gen[3:])
+    assert "--goal-stage one_moved" in gen[3] and "--goal-stage both_moved" in gen[4]
+    train = [ln for ln in lines if "diffskill_ros.train " in ln]
+    assert [ln.split("--stage ")[1].split()[0] for ln in train] == ["vae", "skills", "bc"]
+    assert "--policy-ensemble 3" in train[1] and "--vae-init" in train[0] and "--threads 2" in train[0]
+    export = next(ln for ln in lines if "models.export" in ln)
+    assert "--half skills bc" in export and "rerank" in export
+    readme = (ROOT / "models" / "CutRearrange" / "README.md").read_text()
+    assert "97919df" in readme and "git archive 97919df" in out.stdout
+    shallow = subprocess.run(["git", "rev-parse", "--is-shallow-repository"], cwd=ROOT, capture_output=True, text=True)
+    if shallow.stdout.strip() == "false":  # a full clone holds the bundle the chains start from
+        assert subprocess.run(["git", "cat-file", "-e", "97919df:models/CutRearrange/checkpoint.json"], cwd=ROOT).returncode == 0
+    bad = subprocess.run(["bash", "scripts/train_bundled.sh", "LiftSpread"], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "DRY_RUN" in bad.stderr
