@@ -41,11 +41,12 @@
 # members, planner-mined negatives, the log planner; CONFIGS and EXTRA_DEMOS then do not apply to
 # LiftSpread; "generic": the steps every other task runs).
 #
-# CUTREARRANGE_RECIPE (s39, the default: the bundle of models/CutRearrange/README.md, i.e. 190 demos
+# CUTREARRANGE_RECIPE (s41, the default: the bundle of models/CutRearrange/README.md, i.e. 190 demos
 # by stage plus 80 gripper policy chains from the session-37 bundle's plans (commit 97919df, taken
-# with git archive, as is its VAE for the warm start), 3-member policies, ~4 h on 2 cores; "generic":
+# with git archive, as is its VAE for the warm start), 3-member policies, and that bundle's knife
+# policy grafted in (models.graft), ~4 h on 2 cores; s39: the same without the graft; "generic":
 # the steps every other task runs, with CutRearrange's flags below and a fresh VAE).
-# DRY_RUN=1 prints the s39 recipe's commands instead of running them.
+# DRY_RUN=1 prints the s41/s39 recipe's commands instead of running them.
 #
 # Until the demo generator's datasets exist, the same pipeline runs on synthetic demos with
 # SYNTHETIC=1 (what the tests do, tiny models): only for checking the plumbing, not for results.
@@ -73,8 +74,9 @@ run() {
   if [ "${DRY_RUN:-0}" = "1" ]; then printf '%q ' "$@"; echo; else "$@"; fi
 }
 
-# CutRearrange's s39 recipe (models/CutRearrange/README.md, docs/RESULTS.md sessions 37-39)
-cutrearrange_s39() {
+# CutRearrange's s39 / s41 recipe (models/CutRearrange/README.md, docs/RESULTS.md sessions 37-41)
+cutrearrange_bundle() {
+  local recipe=$1
   local data="data/CutRearrange_cpu" run="runs/CutRearrange_bundled" s37
   s37=$(mktemp -d)
   run git archive 97919df models/CutRearrange -o "$s37/s37.tar"   # the session-37 bundle
@@ -96,6 +98,12 @@ cutrearrange_s39() {
   run "${T[@]}" --stage skills --reward-relabel-p 0.5 --feas-after-reset-p 0.5 --n-cross-tool-neg 256 \
     --n-mined-neg 256 --policy-ensemble 3
   run "${T[@]}" --stage bc
+  if [ "$recipe" = "s41" ]; then
+    # s41: the session-37 bundle's knife (its cuts leave the gripper more to work with; session 41)
+    run python -m diffskill_ros.models.graft --base "$run" --tool knife --donor "$s37/models/CutRearrange" \
+      --out "${run}_graft"
+    run="${run}_graft"
+  fi
   run python -m diffskill_ros.models.export --run "$run" --out models/CutRearrange --half skills bc \
     --planner '{"objective": "log", "latent_prior": "data", "rerank": 10}'
   run python -m diffskill_ros.evaluate --task CutRearrange --method diffskill --configs "$EVAL_CONFIGS" \
@@ -104,11 +112,12 @@ cutrearrange_s39() {
 }
 
 for task in "${TASKS[@]}"; do
-  if [ "$task" = "CutRearrange" ] && [ "${SYNTHETIC:-0}" != "1" ] && [ "${CUTREARRANGE_RECIPE:-s39}" = "s39" ]; then
-    cutrearrange_s39
+  cr_recipe=${CUTREARRANGE_RECIPE:-s41}
+  if [ "$task" = "CutRearrange" ] && [ "${SYNTHETIC:-0}" != "1" ] && [ "$cr_recipe" = "s41" -o "$cr_recipe" = "s39" ]; then
+    cutrearrange_bundle "$cr_recipe"
     continue
   fi
-  [ "${DRY_RUN:-0}" = "1" ] && { echo "DRY_RUN applies to CutRearrange's s39 recipe only" >&2; exit 2; }
+  [ "${DRY_RUN:-0}" = "1" ] && { echo "DRY_RUN applies to CutRearrange's s41/s39 recipes only" >&2; exit 2; }
   data="data/${task}_cpu"
   run="runs/${task}_bundled"
   # LiftSpread's own recipe (LIFTSPREAD_RECIPE=s29): its demos (step 1) and training flags (step 2)

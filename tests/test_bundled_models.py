@@ -73,9 +73,10 @@ def test_bench_takes_the_task_from_the_models_and_names_a_mismatch(capsys):
 
 
 def test_the_cutrearrange_recipe_of_train_bundled_is_its_readmes():
-    """``DRY_RUN=1 bash scripts/train_bundled.sh CutRearrange`` prints the s39 recipe: the demos by
+    """``DRY_RUN=1 bash scripts/train_bundled.sh CutRearrange`` prints the s41 recipe: the demos by
     stage, the gripper's two chain sets from the session-37 bundle (a commit this repository holds),
-    3-member policies, the float16 export with the README's planner settings."""
+    3-member policies, that bundle's knife grafted in, the float16 export with the README's
+    planner settings; the s39 recipe exports the run without the graft."""
     import subprocess
     env = {**__import__("os").environ, "DRY_RUN": "1", "THREADS": "2"}
     out = subprocess.run(["bash", "scripts/train_bundled.sh", "CutRearrange"], cwd=ROOT, env=env, capture_output=True,
@@ -89,8 +90,14 @@ def test_the_cutrearrange_recipe_of_train_bundled_is_its_readmes():
     train = [ln for ln in lines if "diffskill_ros.train " in ln]
     assert [ln.split("--stage ")[1].split()[0] for ln in train] == ["vae", "skills", "bc"]
     assert "--policy-ensemble 3" in train[1] and "--vae-init" in train[0] and "--threads 2" in train[0]
+    graft = next(ln for ln in lines if "models.graft" in ln)
+    assert "--tool knife" in graft and "models/CutRearrange" in graft.split("--donor ")[1]
     export = next(ln for ln in lines if "models.export" in ln)
-    assert "--half skills bc" in export and "rerank" in export
+    assert "--half skills bc" in export and "rerank" in export and "_graft" in export.split("--run ")[1].split()[0]
+    s39 = subprocess.run(["bash", "scripts/train_bundled.sh", "CutRearrange"], cwd=ROOT,
+                         env={**env, "CUTREARRANGE_RECIPE": "s39"}, capture_output=True, text=True, timeout=60)
+    assert s39.returncode == 0 and "models.graft" not in s39.stdout
+    assert "runs/CutRearrange_bundled " in next(ln for ln in s39.stdout.splitlines() if "models.export" in ln)
     readme = (ROOT / "models" / "CutRearrange" / "README.md").read_text()
     assert "97919df" in readme and "git archive 97919df" in out.stdout
     shallow = subprocess.run(["git", "rev-parse", "--is-shallow-repository"], cwd=ROOT, capture_output=True, text=True)
