@@ -67,6 +67,28 @@ def write_part_file(state: Mapping[str, torch.Tensor], path: str | os.PathLike, 
 PLANNING_PREFIXES = ("feasibility.", "reward.")
 
 
+#: the files of a run or bundle that a derived run (``train.finetune``, ``models.graft``) starts from.
+DERIVED_RUN_FILES = ("checkpoint.json", "vae.safetensors", "skills.safetensors", "bc.safetensors", "latent_prior.json",
+                     "planner.json", "metrics.json")
+#: ``checkpoint.json`` extras that describe one export, not the models (a derived run drops them).
+EXPORT_EXTRAS = ("exported_from", "float16_parts")
+
+
+def start_derived_run(src: str | os.PathLike, dst: str | os.PathLike) -> dict[str, Any]:
+    """Copy ``src``'s :data:`DERIVED_RUN_FILES` into ``dst`` (each atomically; the parts a derived run
+    does not rewrite stay byte for byte) and return ``src``'s checkpoint extras less
+    :data:`EXPORT_EXTRAS`, for the derived run's own :func:`save_checkpoint`."""
+    src, dst = Path(src), Path(dst)
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in DERIVED_RUN_FILES:
+        if (src / name).exists():
+            tmp = dst / f".{name}.tmp"
+            tmp.write_bytes((src / name).read_bytes())
+            os.replace(tmp, dst / name)
+    extra = read_checkpoint_info(src).get("extra", {})
+    return {k: v for k, v in (extra if isinstance(extra, dict) else {}).items() if k not in EXPORT_EXTRAS}
+
+
 def planning_weights_digest(run_dir: str | os.PathLike) -> str | None:
     """SHA-256 of the skills part's feasibility and reward tensors (names, shapes, float32 values).
 

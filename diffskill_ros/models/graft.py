@@ -26,14 +26,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
-#: files of the base copied as they are (the parts not rewritten, provenance, planner settings).
-BASE_FILES = ("checkpoint.json", "vae.safetensors", "skills.safetensors", "bc.safetensors", "latent_prior.json",
-              "planner.json", "metrics.json")
 #: normalisation keys a policy's inputs depend on.
 INPUT_NORMALIZATION = ("depth_near", "depth_far")
 
@@ -51,7 +47,7 @@ def graft_policy(base: str | os.PathLike, tool: str, donor: str | os.PathLike, o
     """
     import torch
 
-    from diffskill_ros.models.checkpoint import load_skill_models, read_checkpoint_info, save_checkpoint
+    from diffskill_ros.models.checkpoint import load_skill_models, read_checkpoint_info, save_checkpoint, start_derived_run
     from diffskill_ros.models.policy import policy_members
 
     base, donor, out = Path(base), Path(donor), Path(out)
@@ -82,13 +78,7 @@ def graft_policy(base: str | os.PathLike, tool: str, donor: str | os.PathLike, o
         for i, member in enumerate(targets):
             member.load_state_dict(sources[0 if len(sources) == 1 else i].state_dict())
 
-    out.mkdir(parents=True, exist_ok=True)
-    for name in BASE_FILES:
-        if (base / name).exists():
-            tmp = out / f".{name}.tmp"
-            shutil.copyfile(base / name, tmp)
-            os.replace(tmp, out / name)
-    extra = {key: v for key, v in info.get("extra", {}).items() if key not in ("exported_from", "float16_parts")}
+    extra = start_derived_run(base, out)
     record = {"tool": tool, "base": str(base), "base_weights": info.get("weights", {}), "donor": str(donor),
               "donor_weights": dinfo.get("weights", {}), "donor_members": len(sources), "members": len(targets)}
     extra["grafts"] = [*extra.get("grafts", []), record]

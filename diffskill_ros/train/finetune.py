@@ -30,7 +30,6 @@ import copy
 import dataclasses
 import json
 import os
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -40,8 +39,6 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-STARTING_FILES = ("checkpoint.json", "vae.safetensors", "skills.safetensors", "bc.safetensors", "latent_prior.json",
-                  "planner.json", "metrics.json")
 _VAL_N = 512
 
 
@@ -117,16 +114,6 @@ def _trained_skills_config(info: dict[str, Any]) -> dict[str, Any]:
     return dict(cfg if isinstance(cfg, dict) else extra.get("train_config", {}) or {})
 
 
-def _copy_starting_files(init: Path, run: Path) -> None:
-    """Copy the models' files into the run directory (the parts not trained stay byte for byte)."""
-    run.mkdir(parents=True, exist_ok=True)
-    for name in STARTING_FILES:
-        if (init / name).exists():
-            tmp = run / f".{name}.tmp"
-            shutil.copyfile(init / name, tmp)
-            os.replace(tmp, run / name)
-
-
 def finetune_policies(data_dir: str | os.PathLike | Sequence[str | os.PathLike], run_dir: str | os.PathLike,
                       cfg: FinetuneConfig) -> dict[str, Any]:
     """Fine-tune ``cfg.init``'s policies of ``cfg.tools`` on the demos in ``data_dir``; write ``run_dir``.
@@ -145,7 +132,7 @@ def finetune_policies(data_dir: str | os.PathLike | Sequence[str | os.PathLike],
             named tool is unknown or has no training or held-out demos in the data.
     """
     from diffskill_ros.data.dataset import DemoDataset
-    from diffskill_ros.models.checkpoint import load_skill_models, read_checkpoint_info, save_checkpoint
+    from diffskill_ros.models.checkpoint import load_skill_models, read_checkpoint_info, save_checkpoint, start_derived_run
     from diffskill_ros.train.logs import CSV_NAME, RunLogger
     from diffskill_ros.train.optim import adam_with_policy_decay
     from diffskill_ros.train.plots import plot_loss_curves
@@ -259,7 +246,7 @@ def finetune_policies(data_dir: str | os.PathLike | Sequence[str | os.PathLike],
     units, after = held_out()
     after["val_loss"] = sum(units.values())
 
-    _copy_starting_files(init, run)
+    extra = start_derived_run(init, run)
     metrics = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").exists() else {}
     for k in tools:  # measured on the data the old weights were trained on
         for key in [m for m in metrics if m.endswith("/" + names[k]) and m.startswith(("action_mse", "done_acc"))]:
@@ -271,7 +258,6 @@ def finetune_policies(data_dir: str | os.PathLike | Sequence[str | os.PathLike],
                     "finetune/n_train": int(sum(data.tool_trajs(k, "train").size for k in tools)),
                     "finetune/n_val": int(sum(data.tool_trajs(k, "val").size for k in tools)),
                     "finetune/data_manifest_sha256": ds.manifest_digest})
-    extra = {k: v for k, v in info.get("extra", {}).items() if k not in ("exported_from", "float16_parts")}
     history = list(extra.get("finetunes", []))
     history.append({"init": str(init), "init_weights": info.get("weights", {}), "data": str(dirs[0]) if len(dirs) == 1 else [str(d) for d in dirs],
                     "data_manifest_sha256": ds.manifest_digest,
