@@ -7,12 +7,14 @@ from pathlib import Path
 
 from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig, bundle_auto, resolve_dtype
 
-_PLANNER_DEFAULTS_BEFORE_THEY_EXISTED = {"objective": "product", "rerank": 0, "last_subgoal": "decoded",
-                                         "latent_prior": "standard"}
-_EXECUTOR_DEFAULTS_BEFORE_THEY_EXISTED = {"last_max_steps": 0}
+#: settings added after episodes were recorded without them, per section, with the behaviour they
+#: added to: hashed only when they differ from it, so older episodes and plans stay valid
+_DEFAULTS_BEFORE_THEY_EXISTED = {
+    "planner": {"objective": "product", "rerank": 0, "last_subgoal": "decoded", "latent_prior": "standard"},
+    "executor": {"last_max_steps": 0},
+}
 
 #: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).
-
 MAIN_METHODS = ("diffskill", "trajopt_oracle", "bc", "sac", "td3")
 ABLATION_METHODS = ("single_tool_a", "single_tool_b", "no_discrete_planning", "direct_execution_random",
                     "direct_execution_oracle", "oracle_sequence_planning")
@@ -159,14 +161,10 @@ class EvalConfig:
             for k in _EXECUTION_ONLY:
                 d.pop(k)
             d["planner"].pop("last_subgoal")
-        # planner settings added later are hashed only when they differ from the behaviour they
-        # added to, so older episodes stay valid
-        for k, before in _PLANNER_DEFAULTS_BEFORE_THEY_EXISTED.items():
-            if d["planner"].get(k) == before:
-                d["planner"].pop(k)
-        for k, before in _EXECUTOR_DEFAULTS_BEFORE_THEY_EXISTED.items():
-            if "executor" in d and d["executor"].get(k) == before:
-                d["executor"].pop(k)
+        for section, defaults in _DEFAULTS_BEFORE_THEY_EXISTED.items():
+            for k, before in defaults.items():
+                if section in d and d[section].get(k) == before:
+                    d[section].pop(k)
         # how the gradient is computed (fused or autograd) is not a setting of the result: the same
         # loss, equal up to float rounding, like the thread count (which is not hashed either)
         d["planner"].pop("fused", None)

@@ -192,7 +192,7 @@ class EpisodeRunner:
             if m == "bc":
                 policy = lambda tool, o, g: self._bc(o, g)  # noqa: E731
                 tools, goals = [0], [goal_obs]
-                ecfg = ExecutorConfig(ecfg.max_steps * self.H, ecfg.zero_steps, ecfg.done_threshold)  # one skill
+                ecfg = ExecutorConfig(ecfg.max_steps * self.H, ecfg.zero_steps, ecfg.done_threshold)
             elif m.startswith("direct_execution"):
                 policy, tools, goals = models_policy(self.models), list(self.tool_sequence(configuration.index)), \
                     [goal_obs] * self.H

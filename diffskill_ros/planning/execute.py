@@ -5,9 +5,9 @@
 same order. Per skill i (reference compose_skills.execute, with the reset moved before the
 settling steps so every skill starts with the tools at their start poses):
 
-1. ``act``: up to T policy steps (``ExecutorConfig.steps_of``) toward the decoded subgoal; the skill ends early when the done
-   probability reaches the threshold, never on its first step (the done check runs on the current
-   observation, before acting);
+1. ``act``: up to T policy steps (``ExecutorConfig.steps_of``) toward the decoded subgoal; the
+   skill ends early when the done probability reaches the threshold, never on its first step (the
+   done check runs on the current observation, before acting);
 2. ``reset_tools``: every tool back to its start pose (teleport, ``DoughEnv.reset_tools`` /
    ``/sim/reset_tools``);
 3. ``zero``: ``zero_steps`` zero-action steps (the dough settles);
