@@ -10,6 +10,7 @@ import os
 import random
 import socket
 import tempfile
+import weakref
 from pathlib import Path
 
 #: Fast DDS profile for same-host stacks and tests (docs: shared/ros_interfaces.md B.3.4).
@@ -70,11 +71,16 @@ def default_ros_env(env: dict | None = None) -> dict:
     return out
 
 
+#: the domain locks this process holds (closed ones drop out with their sockets)
+_HELD: "weakref.WeakSet[socket.socket]" = weakref.WeakSet()
+
+
 def lock_domain(lo: int = 1, hi: int = 101) -> tuple[int, socket.socket]:
     """A ROS_DOMAIN_ID in [lo, hi] that no cooperating process holds, and the socket that holds it.
 
     Locks like launch_testing's domain_coordinator: by binding local TCP port 32768 + id; the id
-    stays reserved until the returned socket is closed.
+    stays reserved until the returned socket is closed, and every child it was passed to
+    (:func:`domain_lock_fds`) has exited.
 
     Raises:
         RuntimeError: every id in the range is taken.
@@ -85,10 +91,23 @@ def lock_domain(lo: int = 1, hi: int = 101) -> tuple[int, socket.socket]:
         s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         try:
             s.bind(("127.0.0.1", 32768 + d))
-            return d, s
         except OSError:
             s.close()
+            continue
+        _HELD.add(s)
+        return d, s
     raise RuntimeError(f"no free ROS_DOMAIN_ID in {lo}..{hi}")
+
+
+def domain_lock_fds() -> tuple[int, ...]:
+    """File descriptors of the domain locks this process holds (:func:`lock_domain`), for a node
+    child's ``subprocess.Popen(pass_fds=...)``.
+
+    A bound port stays bound while any process holds it, so a node started with these keeps its
+    domain reserved for as long as it lives. Without them, a node that outlives its parent (the
+    parent killed; the node in a session of its own) would answer the next holder of the id.
+    """
+    return tuple(s.fileno() for s in list(_HELD) if s.fileno() >= 0)
 
 
 def domain_range() -> tuple[int, int]:

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from ros_tools import domain_lock_fds
+
 
 def _stats(ms: list[float]) -> dict[str, float]:
     a = np.asarray(ms, dtype=np.float64)
@@ -62,7 +64,7 @@ def _start_sim(env: dict, params: list[str]) -> subprocess.Popen:
     for p in params:
         cmd += ["-p", p]
     return subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+                            stderr=subprocess.DEVNULL, start_new_session=True, pass_fds=domain_lock_fds())
 
 
 def _stop(proc: subprocess.Popen) -> None:

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from ros_tools import domain_lock_fds
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -54,7 +56,8 @@ class _Stack:
         for name, cmd in cmds.items():
             log = open(logdir / f"{name}.log", "wb")
             self.procs[name] = (subprocess.Popen(cmd, env=env, cwd=REPO, stdin=subprocess.DEVNULL, stdout=log,
-                                                 stderr=subprocess.STDOUT, start_new_session=True), log)
+                                                 stderr=subprocess.STDOUT, start_new_session=True,
+                                                 pass_fds=domain_lock_fds()), log)
 
     def check(self) -> None:
         for name, (p, log) in self.procs.items():

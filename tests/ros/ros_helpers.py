@@ -70,8 +70,12 @@ class Proc:
     def __init__(self, cmd: list[str], log: Path, env: dict[str, str] | None = None) -> None:
         self.cmd, self.log = cmd, log
         self._fh = open(log, "wb")
+        from ros_tools import domain_lock_fds
+        # the node holds the test's domain lock too: an orphan (its test process killed) keeps the id
+        # reserved, so no later test shares a domain with it
         self.popen = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._fh, stderr=subprocess.STDOUT,
-                                      start_new_session=True, cwd=REPO, env=env or dict(os.environ))
+                                      start_new_session=True, cwd=REPO, env=env or dict(os.environ),
+                                      pass_fds=domain_lock_fds())
         self.pid = self.popen.pid
 
     def text(self) -> str:
