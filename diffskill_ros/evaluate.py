@@ -84,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-steps", type=int, default=e.max_steps, help=f"policy steps per skill ({e.max_steps})")
     ap.add_argument("--last-max-steps", type=int, default=e.last_max_steps,
                     help="policy steps of the plan's last skill (default 0: --max-steps)")
+    ap.add_argument("--stop-ratio", type=float, default=e.stop_ratio,
+                    help="plan monitor: before each skill after the first, end the plan when the planner's score of "
+                         "stopping there beats stop-ratio x its score of the remaining skills, both from the current "
+                         "observation (default 0: never; 1: whichever scores higher)")
     ap.add_argument("--zero-steps", type=int, default=e.zero_steps, help=f"settling steps per skill ({e.zero_steps})")
     ap.add_argument("--done-threshold", type=float, default=e.done_threshold,
                     help=f"a skill ends early once its done probability is >= this ({e.done_threshold}, the "
@@ -102,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="execute the plans of an earlier evaluation (its --out, or its <task>_<method> folder) "
                          "where they were made with the same models, planner search settings and configuration, "
                          "instead of planning again: execution-only ablations (--last-subgoal, --max-steps, --last-max-steps, "
-                         "--zero-steps, --done-threshold) in seconds per episode; other episodes are planned")
+                         "--stop-ratio, --zero-steps, --done-threshold) in seconds per episode; other episodes are planned")
     return ap
 
 
@@ -115,7 +119,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
                               reward_scale=a.reward_scale, objective=a.objective, fused=not a.planner_autograd, rerank=a.rerank,
                               last_subgoal=a.last_subgoal, latent_prior=a.latent_prior),
         executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps, done_threshold=a.done_threshold,
-                              last_max_steps=a.last_max_steps),
+                              last_max_steps=a.last_max_steps, stop_ratio=a.stop_ratio),
         threads=a.threads,
         ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_preset=a.oracle_preset, oracle_iterations=a.oracle_iterations,
         rl_run=a.rl_run, reuse_plans=a.reuse_plans)

@@ -112,6 +112,7 @@ class PlannerNode(Node):
 
     def _plan(self) -> str:
         from diffskill_ros.planning import plan_goal_images, plan_with_models
+        from diffskill_ros.planning.monitor import score_settings
         obs, goal = self._pair(COLOR, DEPTH), self._pair(GOAL_COLOR, GOAL_DEPTH)
         if obs is None or goal is None:
             raise RuntimeError("no observation and goal image pair received yet")
@@ -128,7 +129,7 @@ class PlannerNode(Node):
             pd.publish(ma.numpy_to_image(depth[i], "32FC1", header, msg_cls=Image))
         plan = {"plan_id": self.plans, "stamp_ns": ma.time_to_nanoseconds(stamp), "obs_stamp_ns": obs[0],
                 "goal_stamp_ns": goal[0], "horizon": len(res.tools), "planning_time": res.planning_time_s,
-                **res.summary(m.config.action_tools)}
+                "score_settings": score_settings(self.planner_cfg), **res.summary(m.config.action_tools)}
         self.plan_pub.publish(ma.plan_to_string(plan, msg_cls=String))
         text = (f"plan {self.plans}: {' -> '.join(plan['skills'])} score {res.score:.3f}, "
                 f"{res.time_per_sequence_s:.2f} s per sequence")

@@ -11,7 +11,8 @@ sequence is :class:`diffskill_ros.planning.SkillExecutor`'s, exactly as in proce
   the simulator always applies it first) and acts again on the next observation, so runs are
   deterministic.
 
-Inputs are only what a real robot has: colour + aligned depth images, tool poses, plan topics.
+Inputs are only what a real robot has: colour + aligned depth images, tool poses, plan topics
+and, with ``executor.stop_ratio`` > 0 (the plan monitor), the goal images the plan was made for.
 Execution starts only once a complete observation (colour, depth and every tool pose with one
 stamp) is in; a command that cannot be formed stops the execution with an ERROR diagnostic
 instead of killing the node, and a stop (zero twist to every tool) never needs a pose.
@@ -40,6 +41,8 @@ from policy_node.observations import Observations
 
 COLOR = "camera/camera/color/image_raw"
 DEPTH = "camera/camera/aligned_depth_to_color/image_raw"
+#: the goal images (the planner's input too): the plan monitor scores stopping against them
+GOAL = {"color": "goal/color/image_raw", "depth": "goal/aligned_depth_to_color/image_raw"}
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,7 @@ class PolicyNode(LifecycleNode):
         self.models = None
         self.active, self.state, self.reason = False, "unconfigured", ""
         self.plan, self.subgoals, self.skills, self.start_requested = None, {}, None, False
+        self.goal: dict[str, tuple[int, np.ndarray]] = {}
         self.busy_since: float | None = None
         # The outstanding simulator call: (sequence number, client, attempt, future). Answers to
         # any other sequence number (a call given up, stopped or replaced) are ignored.
@@ -138,6 +142,8 @@ class PolicyNode(LifecycleNode):
             for kind in ("color", "depth"):
                 subs.append(self.create_subscription(Image, f"plan/subgoal_{i}/{kind}/image_raw",
                                                      lambda m, i=i, k=kind: self.subgoal_callback(i, k, m), latched))
+        for kind, topic in GOAL.items():
+            subs.append(self.create_subscription(Image, topic, lambda m, k=kind: self.goal_callback(k, m), latched))
         self.twist_pubs = {t: self.create_publisher(TwistStamped, f"tools/{t}/delta_twist_cmds", q) for t in self.tools}
         self.gap_pubs = {t: self.create_publisher(Float64, f"tools/{t}/gap_velocity_cmds", q)
                          for t, s in self.tools.items() if "gap" in s.action.names}
@@ -202,6 +208,12 @@ class PolicyNode(LifecycleNode):
         self.subgoals[(i, kind)] = (ma.time_to_nanoseconds(msg.header.stamp), arr)
         self._maybe_start()
 
+    def goal_callback(self, kind: str, msg: Image) -> None:
+        """A goal image (latched): the plan monitor's reference."""
+        arr = ma.depth_image_to_metres(msg) if kind == "depth" else ma.image_to_numpy(msg, "rgb8")
+        self.goal[kind] = (ma.time_to_nanoseconds(msg.header.stamp), arr)
+        self._maybe_start()
+
     def start_callback(self, request, response):
         """/policy/start: execute the latest plan (as soon as its subgoal images are in)."""
         if not self.active or self.plan is None:
@@ -226,17 +238,32 @@ class PolicyNode(LifecycleNode):
     def _maybe_start(self) -> bool:
         if not (self.active and self.start_requested and self.plan is not None and self.skills is None):
             return False
-        from diffskill_ros.planning import SkillExecutor, models_policy
+        from diffskill_ros.planning import SkillExecutor, models_monitor, models_policy
+        from diffskill_ros.planning.monitor import scoring_config
         H, stamp = len(self.plan["tool_ids"]), self.plan["stamp_ns"]
         got = [self.subgoals.get((i, k)) for i in range(1, H + 1) for k in ("color", "depth")]
         if any(g is None or g[0] != stamp for g in got):
             return False
         if self.obs.latest() is None:  # never act blind: wait for colour + depth + every tool pose
             return False
+        monitored = self.config.executor.stop_ratio > 0
+        goal = [self.goal.get(k) for k in ("color", "depth")]
+        if monitored and any(g is None or g[0] != self.plan.get("goal_stamp_ns") for g in goal):
+            return False  # the monitor needs the goal the plan was made for
         m = self.models
         goals = [m.observation(got[2 * i][1], got[2 * i + 1][1])[None] for i in range(H)]
         tool_ids = [m.tool_id(name) for name in self.plan["skills"]]
-        self.skills = SkillExecutor(models_policy(m), tool_ids, goals, self.task.action_dim, self.config.executor)
+        monitor = None
+        if monitored:
+            try:
+                scoring = scoring_config(self.plan.get("score_settings"))
+            except ValueError as exc:
+                self._abort(f"cannot monitor plan {self.plan['plan_id']}: {exc}", level="ERROR")
+                self.start_requested = False
+                return False
+            monitor = models_monitor(m, tool_ids, goals, m.observation(goal[0][1], goal[1][1])[None], scoring)
+        self.skills = SkillExecutor(models_policy(m), tool_ids, goals, self.task.action_dim, self.config.executor,
+                                    monitor)
         self.start_requested, self.busy_since = False, None
         self._set_state("executing")
         self._pump()
@@ -277,10 +304,15 @@ class PolicyNode(LifecycleNode):
     def _apply(self, cmd) -> None:
         lockstep = self.config.mode == "lockstep"
         if cmd.kind == "finished":
-            self.skills = None
+            ex, self.skills = self.skills, None
             if not lockstep:
                 self._stop_tools()
-            self._set_state("finished")
+            why = ""
+            if ex.stopped_before is not None:
+                log = ex.monitor_log[-1]
+                why = (f"plan monitor: stopping before skill {ex.stopped_before + 1} scores {log['stop']:.3g} > "
+                       f"{self.config.executor.stop_ratio:g} x {log['continue']:.3g} for the rest")
+            self._set_state("finished", why)
             return
         name = self.models.config.action_tools[cmd.tool]
         if cmd.kind == "reset_tools":

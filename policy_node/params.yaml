@@ -19,3 +19,5 @@ policy_node:
       max_steps: 50
       zero_steps: 10
       done_threshold: 0.5
+      last_max_steps: 0     # the last skill's step budget; 0 = max_steps
+      stop_ratio: 0.0       # plan monitor: > 0 ends the plan when stopping scores > ratio x the rest (needs /goal images)

@@ -426,3 +426,61 @@ def test_an_ensemble_feasibility_head_is_its_members_mean_probability():
     one = FrozenMLP.from_sequential(members[0].net)
     with pytest.raises(ValueError, match="same number"):
         FusedHeadsLoss([[one], [one, one]], one, 1.0, 0.0, lambda f, r: f.sum(-1))
+
+
+def test_executor_monitor_ends_the_plan_only_when_stopping_scores_better():
+    goals = [torch.full((1, 4, 2, 2), float(i)) for i in range(3)]
+    asked = []
+
+    def monitor(skill, obs):  # stopping wins before the last skill only
+        asked.append(skill)
+        return (0.5, 0.4) if skill == 2 else (0.1, 0.9)
+
+    def run(ratio):
+        asked.clear()
+        ex = SkillExecutor(lambda tool, obs, goal: (np.ones(4), 0.0), [0, 1, 1], goals, 4,
+                           ExecutorConfig(max_steps=2, zero_steps=1, stop_ratio=ratio), monitor)
+        kinds = []
+        while not ex.finished:
+            kinds.append(ex.next(torch.zeros((1, 4, 2, 2)) if ex.needs_observation else None).kind)
+        return ex, kinds
+
+    ex, kinds = run(1.0)
+    assert asked == [1, 2] and ex.stopped_before == 2 and ex.skill_steps == [2, 2]
+    assert kinds.count("act") == 4 and ex.next(None).kind == "finished"
+    assert ex.monitor_log == [{"skill": 1, "stop": 0.1, "continue": 0.9}, {"skill": 2, "stop": 0.5, "continue": 0.4}]
+    ex, _ = run(0.0)  # the reference: asked and logged, never acted on
+    assert asked == [1, 2] and ex.stopped_before is None and ex.skill_steps == [2, 2, 2]
+    ex, _ = run(1.5)  # stop only by a margin: 0.5 < 1.5 * 0.4
+    assert ex.stopped_before is None and len(ex.monitor_log) == 2
+    with pytest.raises(ValueError, match="monitor"):
+        SkillExecutor(lambda tool, obs, goal: (np.ones(4), 0.0), [0], goals[:1], 4, ExecutorConfig(stop_ratio=1.0))
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="stop_ratio"):
+            ExecutorConfig(stop_ratio=bad)
+
+
+def test_models_monitor_rescores_the_rest_of_the_plan_from_the_observation():
+    from diffskill_ros.planning import models_monitor
+    models = _tiny_skill_models(5)
+    cfg = PlannerConfig(reward_scale=3.0)
+    goals = [torch.rand(1, 4, 64, 64) for _ in range(3)]
+    goal, obs = torch.rand(1, 4, 64, 64), torch.rand(1, 4, 64, 64)
+    tools = [1, 0, 1]
+    monitor = models_monitor(models, tools, goals, goal, cfg)
+    with torch.no_grad():
+        z_o, z_g = models.encode(obs), models.encode(goal)
+        z = models.encode(torch.cat(goals))
+        stop, cont = monitor(1, obs)
+        # stop: the reward of where the dough is; continue: the planner's score of skills 1, 2 from there
+        assert stop == pytest.approx(float(torch.exp(3.0 * models.reward_value(z_o, z_g).clamp(max=0))), rel=1e-5)
+        f = [models.feasibility_prob(0, z_o, z[1:2]), models.feasibility_prob(1, z[1:2], z[2:3])]
+        want = score_terms(torch.stack([x[0] for x in f])[None], models.reward_value(z[2:3], z_g), cfg)[0]
+        assert cont == pytest.approx(float(want[0]), rel=1e-5)
+        # before the last skill only its own feasibility is left
+        want_last = score_terms(models.feasibility_prob(1, z_o, z[2:3])[None], models.reward_value(z[2:3], z_g), cfg)[0]
+        assert monitor(2, obs)[1] == pytest.approx(float(want_last[0]), rel=1e-5)
+    with pytest.raises(ValueError, match="outside"):
+        monitor(3, obs)
+    with pytest.raises(ValueError, match="one goal per skill"):
+        models_monitor(models, tools[:2], goals, goal, cfg)

@@ -11,7 +11,7 @@ from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig, bundle_
 #: added to: hashed only when they differ from it, so older episodes and plans stay valid
 _DEFAULTS_BEFORE_THEY_EXISTED = {
     "planner": {"objective": "product", "rerank": 0, "last_subgoal": "decoded", "latent_prior": "standard"},
-    "executor": {"last_max_steps": 0},
+    "executor": {"last_max_steps": 0, "stop_ratio": 0.0},
 }
 
 #: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).

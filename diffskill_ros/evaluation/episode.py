@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -11,8 +11,8 @@ import torch
 
 from diffskill_ros.evaluation.config import EvalConfig
 from diffskill_ros.losses import ShapeMetric, success
-from diffskill_ros.planning import (ExecutorConfig, SkillExecutor, execute_plan, models_policy, plan_goal_images,
-                                    plan_with_models)
+from diffskill_ros.planning import (ExecutorConfig, SkillExecutor, execute_plan, models_monitor, models_policy,
+                                    plan_goal_images, plan_with_models)
 from diffskill_ros.planning.execute import ExecutionTrace, Frame
 
 
@@ -179,7 +179,7 @@ class EpisodeRunner:
         env.reset(configuration)
         goal = env.goal_images()
         m = cfg.method
-        plan = subgoals = None
+        plan = subgoals = monitor = None
         extra: dict[str, Any] = {}
         if m == "trajopt_oracle":
             frames, extra = self._oracle(configuration)
@@ -196,6 +196,7 @@ class EpisodeRunner:
             elif m.startswith("direct_execution"):
                 policy, tools, goals = models_policy(self.models), list(self.tool_sequence(configuration.index)), \
                     [goal_obs] * self.H
+                ecfg = replace(ecfg, stop_ratio=0.0)  # no plan to monitor
             else:
                 if reuse_plan is None:
                     seqs = None if m == "diffskill" else [self.tool_sequence(configuration.index)]
@@ -207,13 +208,16 @@ class EpisodeRunner:
                 subgoals = plan_goal_images(self.models, latents, goal, cfg.planner)
                 policy = models_policy(self.models)
                 goals = [self.observe(subgoals[0][i], subgoals[1][i]) for i in range(self.H)]
+                monitor = models_monitor(self.models, tools, goals, goal_obs, cfg.planner)
             if plan is None:
                 plan = {"skills": [self.names[k] for k in tools] if m != "bc" else ["bc"], "tool_ids": tools}
-            ex = SkillExecutor(policy, tools, goals, env.action_dim, ecfg)
+            ex = SkillExecutor(policy, tools, goals, env.action_dim, ecfg, monitor)
             trace: ExecutionTrace = execute_plan(env, ex, self.observe)
             frames = trace.frames
             extra = {"skill_steps": trace.skill_steps,
                      "policy_ms_per_step": float(np.median(trace.inference_ms)) if trace.inference_ms else None}
+            if monitor is not None:
+                extra |= {"monitor": trace.monitor_log, "stopped_before_skill": trace.stopped_before}
         ni, final = score_frames(self.task, configuration, frames, cfg)
         return Episode(configuration.index, configuration.stage, m, plan, subgoals, goal, frames, ni, final,
                        success(self.task, final), time.perf_counter() - t0, extra,

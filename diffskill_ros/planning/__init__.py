@@ -6,6 +6,8 @@
   cost (:func:`search_plans`), bound to trained models by :func:`plan_with_models`.
 - :mod:`~diffskill_ros.planning.execute`: the skill-execution state machine shared by the
   evaluation and ``policy_node`` (:class:`SkillExecutor`, :func:`execute_plan`).
+- :mod:`~diffskill_ros.planning.monitor`: the rest of a plan re-scored at each skill boundary
+  against stopping there (:func:`models_monitor`).
 - :func:`bench_planner`, :func:`bench_policy`: ``python -m diffskill_ros.bench planner|policy``.
 """
 
@@ -18,7 +20,7 @@ _WHERE = {
     "ExecutorConfig": "config", "PlannerConfig": "config", "resolve_dtype": "config",
     "resolve_for_run": "config",
     "Command": "execute", "ExecutionTrace": "execute", "SkillExecutor": "execute", "execute_plan": "execute",
-    "models_policy": "execute",
+    "models_policy": "execute", "MonitorFn": "monitor", "models_monitor": "monitor",
     "AdamResult": "planner", "adam_optimize": "planner", "project_ball": "planner",
     "PlanResult": "search", "SequenceResult": "search", "plan_with_models": "search", "score_terms": "search",
     "search_plans": "search", "subgoal_images": "search", "tool_sequences": "search",

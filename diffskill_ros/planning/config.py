@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -190,17 +191,24 @@ class ExecutorConfig:
             follows the last skill, so a longer budget there cannot carry the dough past a later
             subgoal (CutRearrange's second gripper still carries at step 50; docs/RESULTS.md,
             sessions 40-41).
+        stop_ratio: 0 (the reference): every skill of the plan runs. Above 0: before each skill
+            after the first, the plan monitor (:mod:`~diffskill_ros.planning.monitor`) scores
+            stopping there against running the rest; the plan ends when stop > stop_ratio *
+            continue (1: whichever the planner's score prefers; above 1: stop only by that margin).
     """
 
     max_steps: int = 50
     zero_steps: int = 10
     done_threshold: float = 0.5
     last_max_steps: int = 0
+    stop_ratio: float = 0.0
 
     def __post_init__(self) -> None:
         if self.max_steps < 1 or self.zero_steps < 0 or not self.done_threshold > 0.0 or self.last_max_steps < 0:
             raise ValueError(f"need max_steps >= 1, zero_steps >= 0, done_threshold > 0, last_max_steps >= 0; "
                              f"got {self}")
+        if not (self.stop_ratio >= 0 and math.isfinite(self.stop_ratio)):
+            raise ValueError(f"stop_ratio must be a finite number >= 0 (0: never stop early), got {self.stop_ratio}")
 
     def steps_of(self, skill: int, n_skills: int) -> int:
         """Policy step budget of skill ``skill`` (0-based) of a plan of ``n_skills``."""

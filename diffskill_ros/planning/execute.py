@@ -12,7 +12,9 @@ settling steps so every skill starts with the tools at their start poses):
    ``/sim/reset_tools``);
 3. ``zero``: ``zero_steps`` zero-action steps (the dough settles);
 
-then ``finished`` after the last skill.
+then ``finished`` after the last skill. With a plan monitor (:mod:`~diffskill_ros.planning.monitor`)
+each skill after the first starts with a check of the rest of the plan against stopping there; the
+plan ends early when ``ExecutorConfig.stop_ratio`` says so.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy as np
 import torch
 
 from diffskill_ros.planning.config import ExecutorConfig
+from diffskill_ros.planning.monitor import MonitorFn
 
 #: policy(tool id, obs (1, 4, H, W), goal (1, 4, H, W)) -> (full action (A,), done probability).
 PolicyFn = Callable[[int, torch.Tensor, torch.Tensor], tuple[np.ndarray, float]]
@@ -68,17 +71,26 @@ class SkillExecutor:
         goals: the skills' goal observations, each (1, 4, H, W) (normalised decoded subgoals).
         action_dim: A.
         config: executor settings.
+        monitor: the plan monitor (:func:`~diffskill_ros.planning.monitor.models_monitor`), asked
+            before each skill after the first; None: never asked. Its scores are kept in
+            :attr:`monitor_log` whether or not ``config.stop_ratio`` acts on them.
     """
 
     def __init__(self, policy: PolicyFn, tools: Sequence[int], goals: Sequence[torch.Tensor], action_dim: int,
-                 config: ExecutorConfig = ExecutorConfig()) -> None:
+                 config: ExecutorConfig = ExecutorConfig(), monitor: MonitorFn | None = None) -> None:
         if len(tools) != len(goals) or not tools:
             raise ValueError(f"need one goal per skill, got {len(tools)} tools and {len(goals)} goals")
+        if config.stop_ratio > 0 and monitor is None:
+            raise ValueError(f"stop_ratio {config.stop_ratio} needs a plan monitor")
         self.policy, self.tools, self.goals = policy, [int(t) for t in tools], list(goals)
-        self.action_dim, self.config = int(action_dim), config
+        self.action_dim, self.config, self.monitor = int(action_dim), config, monitor
         self.skill, self.phase, self.step = 0, "act", 0
         self.inference_ms: list[float] = []
         self.skill_steps: list[int] = []
+        #: one {"skill", "stop", "continue"} per monitored boundary
+        self.monitor_log: list[dict[str, float]] = []
+        #: the skill the plan ended before (the monitor stopped it); None: it ran to the end
+        self.stopped_before: int | None = None
 
     @property
     def finished(self) -> bool:
@@ -100,6 +112,8 @@ class SkillExecutor:
                 if self.step < limit:
                     if obs is None:
                         raise ValueError("the next command is a policy step: pass the current observation")
+                    if self.step == 0 and self._monitor_stops(obs):
+                        continue
                     t0 = time.perf_counter()
                     action, done = self.policy(k, obs, self.goals[self.skill])
                     self.inference_ms.append((time.perf_counter() - t0) * 1e3)
@@ -120,6 +134,17 @@ class SkillExecutor:
                 self._maybe_next_skill()
                 return cmd
         return Command("finished", -1, -1)
+
+    def _monitor_stops(self, obs: torch.Tensor) -> bool:
+        """At a skill's first step: ask the monitor (once) and end the plan if stopping scores better."""
+        if self.monitor is None or self.skill == 0 or len(self.monitor_log) >= self.skill:
+            return False
+        stop, cont = self.monitor(self.skill, obs)
+        self.monitor_log.append({"skill": self.skill, "stop": stop, "continue": cont})
+        if self.config.stop_ratio > 0 and stop > self.config.stop_ratio * cont:
+            self.stopped_before, self.skill = self.skill, len(self.tools)
+            return True
+        return False
 
     def _end_skill(self) -> None:
         self.skill_steps.append(self.step)
@@ -150,12 +175,15 @@ class Frame:
 
 @dataclass
 class ExecutionTrace:
-    """What :func:`execute_plan` did: frames (index 0 = start), commands, per-skill step counts."""
+    """What :func:`execute_plan` did: frames (index 0 = start), commands, per-skill step counts, the
+    monitor's scores and the skill the plan stopped before (:class:`SkillExecutor`'s)."""
 
     frames: list[Frame] = field(default_factory=list)
     commands: list[Command] = field(default_factory=list)
     skill_steps: list[int] = field(default_factory=list)
     inference_ms: list[float] = field(default_factory=list)
+    monitor_log: list[dict[str, float]] = field(default_factory=list)
+    stopped_before: int | None = None
 
     @property
     def actions(self) -> np.ndarray:
@@ -196,4 +224,5 @@ def execute_plan(env, executor: SkillExecutor, observe: Callable[[np.ndarray, np
         else:
             trace.frames[-1] = frame
     trace.skill_steps, trace.inference_ms = list(executor.skill_steps), list(executor.inference_ms)
+    trace.monitor_log, trace.stopped_before = list(executor.monitor_log), executor.stopped_before
     return trace

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -43,3 +44,13 @@ def test_ros_lockstep_matches_in_process(ros_domain, tmp_path):
     assert np.array_equal(frames[0].rgb, local.frames[0].rgb)
     np.testing.assert_allclose(frames[-1].particles, local.frames[-1].particles, rtol=0, atol=1e-6)
     assert abs(final - local.final_ni) < 1e-6, (final, local.final_ni)
+
+    # The plan monitor (a ratio this small always prefers stopping) ends the plan before its second
+    # skill in both paths: policy_node scores it from the goal images and the plan's score settings.
+    stop_cfg = dataclasses.replace(cfg, executor=dataclasses.replace(cfg.executor, stop_ratio=1e-12))
+    local_stop = EpisodeRunner(stop_cfg, task, DoughEnv(task, cfg.profile), load_skill_models(models_dir)).run(conf)
+    assert local_stop.extra["stopped_before_skill"] == 1 and len(local_stop.frames) < len(local.frames)
+    frames, plan, _, _, _ = run_episode(stop_cfg, 0, timeout=max(240.0, SIM_START_TIMEOUT), domain=ros_domain)
+    assert plan["score_settings"] == {"feasibility_floor": 0.01, "reward_scale": 10.0}
+    assert len(frames) == len(local_stop.frames), [f.kind for f in frames]
+    np.testing.assert_allclose(frames[-1].particles, local_stop.frames[-1].particles, rtol=0, atol=1e-6)
