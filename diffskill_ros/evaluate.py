@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from diffskill_ros.evaluation.config import METHOD_NOTES, METHODS, EvalConfig
-from diffskill_ros.planning.config import LAST_SUBGOALS, RERANK_AUTO, ExecutorConfig, PlannerConfig
+from diffskill_ros.planning.config import LAST_SUBGOALS, REPEAT_AUTO, RERANK_AUTO, ExecutorConfig, PlannerConfig
 
 
 def _rerank(text: str) -> int:
@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="plan monitor: before each skill after the first, end the plan when the planner's score of "
                          "stopping there beats stop-ratio x its score of the remaining skills, both from the current "
                          "observation (default 0: never; 1: whichever scores higher)")
+    ap.add_argument("--repeat-last", type=int, default=REPEAT_AUTO,
+                    help="run the plan's last skill this many more times, each after a tool reset, toward the same "
+                         "subgoal (0: the reference); default auto: the models' planner.json, else 0")
     ap.add_argument("--zero-steps", type=int, default=e.zero_steps, help=f"settling steps per skill ({e.zero_steps})")
     ap.add_argument("--done-threshold", type=float, default=e.done_threshold,
                     help=f"a skill ends early once its done probability is >= this ({e.done_threshold}, the "
@@ -106,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="execute the plans of an earlier evaluation (its --out, or its <task>_<method> folder) "
                          "where they were made with the same models, planner search settings and configuration, "
                          "instead of planning again: execution-only ablations (--last-subgoal, --max-steps, --last-max-steps, "
-                         "--stop-ratio, --zero-steps, --done-threshold) in seconds per episode; other episodes are planned")
+                         "--stop-ratio, --repeat-last, --zero-steps, --done-threshold) in seconds per episode; other episodes are planned")
     return ap
 
 
@@ -119,7 +122,8 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
                               reward_scale=a.reward_scale, objective=a.objective, fused=not a.planner_autograd, rerank=a.rerank,
                               last_subgoal=a.last_subgoal, latent_prior=a.latent_prior),
         executor=ExecutorConfig(max_steps=a.max_steps, zero_steps=a.zero_steps, done_threshold=a.done_threshold,
-                              last_max_steps=a.last_max_steps, stop_ratio=a.stop_ratio),
+                              last_max_steps=a.last_max_steps, stop_ratio=a.stop_ratio,
+                              repeat_last=a.repeat_last),
         threads=a.threads,
         ni_every=a.ni_every, figure=not a.no_figure, video=not a.no_video, oracle_preset=a.oracle_preset, oracle_iterations=a.oracle_iterations,
         rl_run=a.rl_run, reuse_plans=a.reuse_plans)

@@ -67,7 +67,8 @@ class PolicyNodeConfig:
         world_frame: frame id of the twists.
         threads: torch CPU threads.
         max_skills: subgoal topics subscribed (/plan/subgoal_1..max_skills).
-        executor: skill execution settings.
+        executor: skill execution settings ('auto' ``repeat_last``, the default: the models'
+            ``planner.json``, resolved at configure).
     """
 
     task: str = "LiftSpread"
@@ -84,7 +85,7 @@ class PolicyNodeConfig:
     world_frame: str = "world"
     threads: int = 1
     max_skills: int = 3
-    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    executor: ExecutorConfig = field(default_factory=lambda: ExecutorConfig().bundle_auto())
 
     def __post_init__(self) -> None:
         if self.mode not in ("realtime", "lockstep") or self.sensor_qos not in ("sensor_data", "reliable"):
@@ -124,10 +125,15 @@ class PolicyNode(LifecycleNode):
             from diffskill_ros.tasks import load_task
             torch.set_num_threads(cfg.threads)
             self.task = load_task(cfg.task)
-            self.models = load_skill_models(cfg.models or Path(__file__).resolve().parents[1] / "models" / cfg.task)
+            models_dir = cfg.models or Path(__file__).resolve().parents[1] / "models" / cfg.task
+            self.models = load_skill_models(models_dir)
+            self.executor_cfg = cfg.executor.resolve_for_run(models_dir)
         except Exception as exc:  # noqa: BLE001 - any load error fails the transition with its reason
             self.get_logger().error(f"configure failed: {exc}")
             return TransitionCallbackReturn.FAILURE
+        e = self.executor_cfg
+        self.get_logger().info(f"executor: {e.max_steps} steps per skill, the last skill {1 + e.repeat_last} time(s)"
+                               f"{f', plan monitor at ratio {e.stop_ratio:g}' if e.stop_ratio else ''}")
         self.tools = {t.name: t for t in self.task.actuated_tools}
         self.slices = self.task.action_slices()
         sensor = qos_profile_sensor_data if cfg.sensor_qos == "sensor_data" else QoSProfile(depth=10)
@@ -246,7 +252,7 @@ class PolicyNode(LifecycleNode):
             return False
         if self.obs.latest() is None:  # never act blind: wait for colour + depth + every tool pose
             return False
-        monitored = self.config.executor.stop_ratio > 0
+        monitored = self.executor_cfg.stop_ratio > 0
         goal = [self.goal.get(k) for k in ("color", "depth")]
         if monitored and any(g is None or g[0] != self.plan.get("goal_stamp_ns") for g in goal):
             return False  # the monitor needs the goal the plan was made for
@@ -261,9 +267,9 @@ class PolicyNode(LifecycleNode):
                 self._abort(f"cannot monitor plan {self.plan['plan_id']}: {exc}", level="ERROR")
                 self.start_requested = False
                 return False
-            monitor = models_monitor(m, tool_ids, goals, m.observation(goal[0][1], goal[1][1])[None], scoring)
-        self.skills = SkillExecutor(models_policy(m), tool_ids, goals, self.task.action_dim, self.config.executor,
-                                    monitor)
+            monitor = models_monitor(m, *self.executor_cfg.skills_of(tool_ids, goals),
+                                     m.observation(goal[0][1], goal[1][1])[None], scoring)
+        self.skills = SkillExecutor(models_policy(m), tool_ids, goals, self.task.action_dim, self.executor_cfg, monitor)
         self.start_requested, self.busy_since = False, None
         self._set_state("executing")
         self._pump()
@@ -311,7 +317,7 @@ class PolicyNode(LifecycleNode):
             if ex.stopped_before is not None:
                 log = ex.monitor_log[-1]
                 why = (f"plan monitor: stopping before skill {ex.stopped_before + 1} scores {log['stop']:.3g} > "
-                       f"{self.config.executor.stop_ratio:g} x {log['continue']:.3g} for the rest")
+                       f"{self.executor_cfg.stop_ratio:g} x {log['continue']:.3g} for the rest")
             self._set_state("finished", why)
             return
         name = self.models.config.action_tools[cmd.tool]

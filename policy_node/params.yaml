@@ -21,3 +21,4 @@ policy_node:
       done_threshold: 0.5
       last_max_steps: 0     # the last skill's step budget; 0 = max_steps
       stop_ratio: 0.0       # plan monitor: > 0 ends the plan when stopping scores > ratio x the rest (needs /goal images)
+      repeat_last: -1       # more passes of the last skill; -1 = the models' planner.json, else 0

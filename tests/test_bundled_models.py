@@ -35,6 +35,8 @@ def test_bundle_loads_whole_and_matches_its_task(task):
     resolved = resolve_for_run(bundle_auto(), d)
     assert resolved.objective in ("product", "log") and resolved.latent_prior in ("standard", "data")
     assert resolved.rerank >= 0
+    from diffskill_ros.planning import ExecutorConfig
+    assert ExecutorConfig().bundle_auto().resolve_for_run(d).repeat_last >= 0  # and the execution's
     if resolved.latent_prior == "data":  # then its latent_prior.json belongs to its VAE
         assert models.latent_prior is not None, models.latent_prior_error
         assert models.latent_prior.dim == models.config.vae.latent_dim

@@ -484,3 +484,36 @@ def test_models_monitor_rescores_the_rest_of_the_plan_from_the_observation():
         monitor(3, obs)
     with pytest.raises(ValueError, match="one goal per skill"):
         models_monitor(models, tools[:2], goals, goal, cfg)
+
+
+def test_repeat_last_runs_the_last_skill_again_and_auto_is_the_run_directorys(tmp_path):
+    import json
+
+    from diffskill_ros.planning.config import REPEAT_AUTO
+    goals = [torch.full((1, 4, 2, 2), float(i)) for i in range(2)]
+    seen = []
+
+    def policy(tool, obs, goal):
+        seen.append((tool, float(goal.flatten()[0])))
+        return np.zeros(4), 0.0
+    ex = SkillExecutor(policy, [0, 1], goals, 4, ExecutorConfig(max_steps=2, zero_steps=1, repeat_last=2))
+    kinds = []
+    while not ex.finished:
+        kinds.append(ex.next(torch.zeros((1, 4, 2, 2)) if ex.needs_observation else None).kind)
+    # the last skill (tool 1 toward goal 1) three times, each after a reset and the settling step
+    assert ex.tools == [0, 1, 1, 1] and ex.skill_steps == [2, 2, 2, 2]
+    assert seen == [(0, 0.0)] * 2 + [(1, 1.0)] * 6 and kinds.count("reset_tools") == 4
+    assert ExecutorConfig(repeat_last=0).skills_of([3], ["g"]) == ([3], ["g"])
+    # 'auto': the run directory's planner.json, else 0; it must be resolved before it executes
+    auto = ExecutorConfig().bundle_auto()
+    assert auto.repeat_last == REPEAT_AUTO and auto.resolve_for_run(tmp_path).repeat_last == 0
+    (tmp_path / "planner.json").write_text(json.dumps({"objective": "log", "repeat_last": 3}))
+    assert auto.resolve_for_run(tmp_path).repeat_last == 3
+    assert ExecutorConfig(repeat_last=1).resolve_for_run(tmp_path).repeat_last == 1  # explicit wins
+    with pytest.raises(ValueError, match="resolved"):
+        SkillExecutor(policy, [0], goals[:1], 4, auto)
+    (tmp_path / "planner.json").write_text(json.dumps({"repeat_last": -2}))
+    with pytest.raises(ValueError, match="repeat_last must be an integer >= 0"):
+        auto.resolve_for_run(tmp_path)
+    with pytest.raises(ValueError, match="repeat_last"):
+        ExecutorConfig(repeat_last=-3)

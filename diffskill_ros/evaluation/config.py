@@ -11,7 +11,7 @@ from diffskill_ros.planning.config import ExecutorConfig, PlannerConfig, bundle_
 #: added to: hashed only when they differ from it, so older episodes and plans stay valid
 _DEFAULTS_BEFORE_THEY_EXISTED = {
     "planner": {"objective": "product", "rerank": 0, "last_subgoal": "decoded", "latent_prior": "standard"},
-    "executor": {"last_max_steps": 0, "stop_ratio": 0.0},
+    "executor": {"last_max_steps": 0, "stop_ratio": 0.0, "repeat_last": 0},
 }
 
 #: Table 1 methods, then the ablations (reference section 6; definitions in METHOD_NOTES).
@@ -59,7 +59,8 @@ class EvalConfig:
         planner: planner settings (horizon 0 = the task's num_stages; 'auto' settings are resolved
             against the models' run directory at construction). Default: the reference's, except
             the settings a bundle may name ('auto': its ``planner.json``, as planner_node runs).
-        executor: skill execution settings.
+        executor: skill execution settings ('auto' ones resolved as the planner's; default: the
+            reference's, except ``repeat_last``, the bundle's).
         threads: torch CPU threads (planning results depend on it; both paths use the same).
         metric_seed: seed of the metric's fixed 500-particle subsamples.
         ni_every: normalized improvement is evaluated every this many steps (plus at each skill's
@@ -91,7 +92,7 @@ class EvalConfig:
     out: str = "out/eval"
     through_ros: bool = False
     planner: PlannerConfig = field(default_factory=bundle_auto)
-    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    executor: ExecutorConfig = field(default_factory=lambda: ExecutorConfig().bundle_auto())
     threads: int = 1
     metric_seed: int = 0
     ni_every: int = 10
@@ -122,6 +123,7 @@ class EvalConfig:
         # fingerprint and the ROS nodes' parameters all see concrete values.
         from diffskill_ros.planning.config import resolve_for_run
         object.__setattr__(self, "planner", resolve_for_run(self.planner, self.models_dir()))
+        object.__setattr__(self, "executor", self.executor.resolve_for_run(self.models_dir()))
 
     def indices(self) -> range:
         """Configuration indices this run covers."""

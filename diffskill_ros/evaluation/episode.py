@@ -192,7 +192,7 @@ class EpisodeRunner:
             if m == "bc":
                 policy = lambda tool, o, g: self._bc(o, g)  # noqa: E731
                 tools, goals = [0], [goal_obs]
-                ecfg = ExecutorConfig(ecfg.max_steps * self.H, ecfg.zero_steps, ecfg.done_threshold)
+                ecfg = ExecutorConfig(ecfg.max_steps * self.H, ecfg.zero_steps, ecfg.done_threshold)  # one skill
             elif m.startswith("direct_execution"):
                 policy, tools, goals = models_policy(self.models), list(self.tool_sequence(configuration.index)), \
                     [goal_obs] * self.H
@@ -208,7 +208,7 @@ class EpisodeRunner:
                 subgoals = plan_goal_images(self.models, latents, goal, cfg.planner)
                 policy = models_policy(self.models)
                 goals = [self.observe(subgoals[0][i], subgoals[1][i]) for i in range(self.H)]
-                monitor = models_monitor(self.models, tools, goals, goal_obs, cfg.planner)
+                monitor = models_monitor(self.models, *ecfg.skills_of(tools, goals), goal_obs, cfg.planner)
             if plan is None:
                 plan = {"skills": [self.names[k] for k in tools] if m != "bc" else ["bc"], "tool_ids": tools}
             ex = SkillExecutor(policy, tools, goals, env.action_dim, ecfg, monitor)

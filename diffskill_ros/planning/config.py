@@ -8,10 +8,11 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 #: planner loss choices ('auto': the run directory's ``planner.json``, see :func:`resolve_for_run`).
 OBJECTIVES = ("product", "log", "auto")
-#: the file in a run directory naming the planner settings its models were validated with.
+#: the file in a run directory naming the planner (and execution) settings its models were validated with.
 PLANNER_JSON = "planner.json"
 #: where the planner's seeds and ball live ('auto': the run directory's ``planner.json``).
 LATENT_PRIORS = ("standard", "data", "auto")
@@ -19,16 +20,21 @@ LATENT_PRIORS = ("standard", "data", "auto")
 LAST_SUBGOALS = ("decoded", "goal", "goal_decoded")
 #: ``PlannerConfig.rerank`` 'auto': the run directory's ``planner.json``, else 0.
 RERANK_AUTO = -1
-#: the settings ``planner.json`` may name, with their valid values there (rerank: an int >= 0).
-BUNDLE_SETTINGS = {"objective": ("product", "log"), "latent_prior": ("standard", "data"), "rerank": "an integer >= 0"}
+#: ``ExecutorConfig.repeat_last`` 'auto': the run directory's ``planner.json``, else 0.
+REPEAT_AUTO = -1
+#: the settings ``planner.json`` may name, with their valid values there (rerank, repeat_last: an
+#: int >= 0); repeat_last is an ExecutorConfig field, the others PlannerConfig's.
+BUNDLE_SETTINGS = {"objective": ("product", "log"), "latent_prior": ("standard", "data"), "rerank": "an integer >= 0",
+                   "repeat_last": "an integer >= 0"}
+_EXECUTOR_SETTINGS = ("repeat_last",)
 #: what 'auto' means without ``planner.json`` (the reference).
-_REFERENCE = {"objective": "product", "latent_prior": "standard", "rerank": 0}
-#: each setting's 'auto' value in PlannerConfig
-_AUTO = {"objective": "auto", "latent_prior": "auto", "rerank": RERANK_AUTO}
+_REFERENCE = {"objective": "product", "latent_prior": "standard", "rerank": 0, "repeat_last": 0}
+#: each setting's 'auto' value in its config
+_AUTO = {"objective": "auto", "latent_prior": "auto", "rerank": RERANK_AUTO, "repeat_last": REPEAT_AUTO}
 
 
 def _valid_bundle_value(key: str, value) -> bool:
-    if key == "rerank":
+    if key in ("rerank", "repeat_last"):
         return isinstance(value, int) and not isinstance(value, bool) and value >= 0
     return value in BUNDLE_SETTINGS[key]
 
@@ -145,7 +151,24 @@ class PlannerConfig:
 def bundle_auto(cfg: PlannerConfig | None = None) -> PlannerConfig:
     """``cfg`` (default ``PlannerConfig()``) with every setting a bundle may name set to 'auto',
     for :func:`resolve_for_run` to fill from ``planner.json`` (what planner_node runs)."""
-    return dataclasses.replace(cfg or PlannerConfig(), **_AUTO)
+    return dataclasses.replace(cfg or PlannerConfig(), **{k: v for k, v in _AUTO.items() if k not in _EXECUTOR_SETTINGS})
+
+
+def _resolve(cfg, keys: tuple[str, ...], run_dir: str | os.PathLike):
+    """``cfg`` with those of ``keys`` that are 'auto' replaced by the run directory's ``planner.json``
+    (the reference's value where it names none)."""
+    auto = [k for k in keys if getattr(cfg, k) == _AUTO[k]]
+    if not auto:
+        return cfg
+    path = Path(run_dir) / PLANNER_JSON
+    bundled: dict = {}
+    if path.is_file():
+        try:
+            bundled = json.loads(path.read_text())
+        except ValueError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+        check_bundle_settings(bundled, str(path))
+    return dataclasses.replace(cfg, **{k: bundled.get(k, _REFERENCE[k]) for k in auto})
 
 
 def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerConfig:
@@ -160,18 +183,7 @@ def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerCo
     Raises:
         ValueError: ``planner.json`` is not a JSON object of known settings with valid values.
     """
-    auto = [k for k in BUNDLE_SETTINGS if getattr(cfg, k) == _AUTO[k]]
-    if not auto:
-        return cfg
-    path = Path(run_dir) / PLANNER_JSON
-    bundled: dict = {}
-    if path.is_file():
-        try:
-            bundled = json.loads(path.read_text())
-        except ValueError as exc:
-            raise ValueError(f"{path}: not valid JSON ({exc})") from exc
-        check_bundle_settings(bundled, str(path))
-    return dataclasses.replace(cfg, **{k: bundled.get(k, _REFERENCE[k]) for k in auto})
+    return _resolve(cfg, tuple(k for k in BUNDLE_SETTINGS if k not in _EXECUTOR_SETTINGS), run_dir)
 
 
 @dataclass(frozen=True)
@@ -195,6 +207,12 @@ class ExecutorConfig:
             after the first, the plan monitor (:mod:`~diffskill_ros.planning.monitor`) scores
             stopping there against running the rest; the plan ends when stop > stop_ratio *
             continue (1: whichever the planner's score prefers; above 1: stop only by that margin).
+        repeat_last: the plan's last skill runs this many more times after it, each after the
+            usual tool reset and settling, toward the same subgoal (0: the reference). A rolling
+            pin's pass ends on a plateau; another pass from the start pose flattens further
+            (models/LiftSpread; docs/RESULTS.md, session 42). -1 ('auto', the default of
+            ``evaluate`` and policy_node): the models' ``planner.json``, else 0
+            (:meth:`resolve_for_run`).
     """
 
     max_steps: int = 50
@@ -202,13 +220,35 @@ class ExecutorConfig:
     done_threshold: float = 0.5
     last_max_steps: int = 0
     stop_ratio: float = 0.0
+    repeat_last: int = 0
 
     def __post_init__(self) -> None:
         if self.max_steps < 1 or self.zero_steps < 0 or not self.done_threshold > 0.0 or self.last_max_steps < 0:
             raise ValueError(f"need max_steps >= 1, zero_steps >= 0, done_threshold > 0, last_max_steps >= 0; "
                              f"got {self}")
+        if self.repeat_last < REPEAT_AUTO:
+            raise ValueError(f"repeat_last must be >= 0 (or {REPEAT_AUTO}, auto), got {self.repeat_last}")
         if not (self.stop_ratio >= 0 and math.isfinite(self.stop_ratio)):
             raise ValueError(f"stop_ratio must be a finite number >= 0 (0: never stop early), got {self.stop_ratio}")
+
+    def skills_of(self, tools: Sequence[int], goals: Sequence) -> tuple[list[int], list]:
+        """The skills executed for a plan's (tools, goals): the plan's, its last ``repeat_last`` more times."""
+        if self.repeat_last == REPEAT_AUTO:
+            raise ValueError("executor repeat_last -1 (auto) must be resolved against the models' run directory "
+                             "first (ExecutorConfig.resolve_for_run)")
+        tools, goals = list(tools), list(goals)
+        if tools and goals:
+            tools, goals = tools + tools[-1:] * self.repeat_last, goals + goals[-1:] * self.repeat_last
+        return tools, goals
+
+    def bundle_auto(self) -> ExecutorConfig:
+        """This config with the settings a bundle may name (``repeat_last``) set to 'auto'."""
+        return dataclasses.replace(self, **{k: _AUTO[k] for k in _EXECUTOR_SETTINGS})
+
+    def resolve_for_run(self, run_dir: str | os.PathLike) -> ExecutorConfig:
+        """This config with its 'auto' settings replaced by the run directory's ``planner.json``
+        (as :func:`resolve_for_run` for the planner's)."""
+        return _resolve(self, _EXECUTOR_SETTINGS, run_dir)
 
     def steps_of(self, skill: int, n_skills: int) -> int:
         """Policy step budget of skill ``skill`` (0-based) of a plan of ``n_skills``."""

@@ -69,9 +69,11 @@ class SkillExecutor:
         policy: the per-tool policy (:data:`PolicyFn`).
         tools: the plan's tool ids, one per skill.
         goals: the skills' goal observations, each (1, 4, H, W) (normalised decoded subgoals).
+            With ``config.repeat_last`` the last skill runs again (:meth:`ExecutorConfig.skills_of`).
         action_dim: A.
         config: executor settings.
-        monitor: the plan monitor (:func:`~diffskill_ros.planning.monitor.models_monitor`), asked
+        monitor: the plan monitor (:func:`~diffskill_ros.planning.monitor.models_monitor` of
+            ``config.skills_of(tools, goals)``), asked
             before each skill after the first; None: never asked. Its scores are kept in
             :attr:`monitor_log` whether or not ``config.stop_ratio`` acts on them.
     """
@@ -80,6 +82,7 @@ class SkillExecutor:
                  config: ExecutorConfig = ExecutorConfig(), monitor: MonitorFn | None = None) -> None:
         if len(tools) != len(goals) or not tools:
             raise ValueError(f"need one goal per skill, got {len(tools)} tools and {len(goals)} goals")
+        tools, goals = config.skills_of(tools, goals)
         if config.stop_ratio > 0 and monitor is None:
             raise ValueError(f"stop_ratio {config.stop_ratio} needs a plan monitor")
         self.policy, self.tools, self.goals = policy, [int(t) for t in tools], list(goals)
