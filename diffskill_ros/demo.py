@@ -82,7 +82,9 @@ def run_stack(args) -> int:
                "success": ep["success"], "through_ros": cfg.through_ros,
                "plan_figure": str(media / f"config_{cfg.start}.png"), "video": str(media / f"config_{cfg.start}.mp4"),
                "table": str(Path(cfg.out) / "table.md"), "total_seconds": time.perf_counter() - t0}
-    print(f"plan: {' -> '.join(summary['plan'])}")
+    repeats = cfg.executor.repeat_last
+    print(f"plan: {' -> '.join(summary['plan'])}"
+          + (f" (its last skill {1 + repeats} times: the models' planner.json repeat_last {repeats})" if repeats else ""))
     print(f"normalized improvement {summary['normalized_improvement']:.3f} "
           f"({'success' if ep['success'] else 'no success'} at threshold {_threshold(cfg.task)})")
     print(f"plan figure: {summary['plan_figure']}")

@@ -30,7 +30,9 @@
 # (standard|data: planner.json's latent_prior, where the planner searches; default data for
 # CutRearrange, none otherwise), PLANNER_RERANK (planner.json's rerank, `evaluate --rerank`: choose
 # among each sequence's best M seeds at the latents of their decoded subgoals; default 10 for
-# CutRearrange, docs/RESULTS.md session 23, none otherwise), HALF (parts stored as float16 by
+# CutRearrange, docs/RESULTS.md session 23, none otherwise), REPEAT_LAST (planner.json's repeat_last,
+# `evaluate --repeat-last`: more passes of the plan's last skill; default 8 for LiftSpread, whose pin
+# flattens further with each, docs/RESULTS.md session 42, none otherwise), HALF (parts stored as float16 by
 # `python -m diffskill_ros.models.export`; default "skills bc" for LiftSpread, whose run with 3-member
 # policies is 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s32, the default: s29, then
 # the pin's policy fine-tuned (FINETUNE_SEED, default 1) on POLICY_CHAINS (default 200) pin demos from where those models' own
@@ -197,6 +199,8 @@ PY
   [ -z "${PLANNER_RERANK+x}" ] && [ "$cr" = "1" ] && rerank=10
   [ -z "${SKILL_ARGS+x}" ] && [ "$ls29" = "1" ] && skill_args="--policy-ensemble 3 --n-mined-neg 256"
   [ -z "${PLANNER_OBJECTIVE+x}" ] && [ "$ls29" = "1" ] && objective=log
+  repeat_last=${REPEAT_LAST-}
+  [ -z "${REPEAT_LAST+x}" ] && [ "$task" = "LiftSpread" ] && repeat_last=8
   half=${HALF-}
   [ -z "${HALF+x}" ] && [ "$task" = "LiftSpread" ] && half="skills bc"
   VAE_ARGS=()
@@ -215,12 +219,13 @@ PY
     --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
   # 3. the bundled copy (diffskill_ros.models.export): weights (HALF parts as float16), checkpoint.json,
   # the latent prior, metrics for provenance, and planner.json with the settings named above
-  planner=$(python - "$objective" "$latent_prior" "$rerank" <<'PY'
+  planner=$(python - "$objective" "$latent_prior" "$rerank" "$repeat_last" <<'PY'
 import json, sys
-objective, prior, rerank = sys.argv[1:]
+objective, prior, rerank, repeat_last = sys.argv[1:]
 settings = {k: v for k, v in (("objective", objective), ("latent_prior", prior)) if v}
-if rerank:
-    settings["rerank"] = int(rerank)
+for key, value in (("rerank", rerank), ("repeat_last", repeat_last)):
+    if value:
+        settings[key] = int(value)
 print(json.dumps(settings))
 PY
 )
