@@ -12,9 +12,11 @@ settling steps so every skill starts with the tools at their start poses):
    ``/sim/reset_tools``);
 3. ``zero``: ``zero_steps`` zero-action steps (the dough settles);
 
-then ``finished`` after the last skill. With a plan monitor (:mod:`~diffskill_ros.planning.monitor`)
-each skill after the first starts with a check of the rest of the plan against stopping there; the
-plan ends early when ``ExecutorConfig.stop_ratio`` says so.
+then ``finished`` after the last skill. ``ExecutorConfig.repeat_last`` runs the last skill again,
+toward the same subgoal, that many more times. With a plan monitor
+(:mod:`~diffskill_ros.planning.monitor`) each skill after the first starts with a check of the
+rest of the plan against stopping there; the plan ends early when ``ExecutorConfig.stop_ratio``
+says so.
 """
 
 from __future__ import annotations
@@ -73,9 +75,9 @@ class SkillExecutor:
         action_dim: A.
         config: executor settings.
         monitor: the plan monitor (:func:`~diffskill_ros.planning.monitor.models_monitor` of
-            ``config.skills_of(tools, goals)``), asked
-            before each skill after the first; None: never asked. Its scores are kept in
-            :attr:`monitor_log` whether or not ``config.stop_ratio`` acts on them.
+            ``config.skills_of(tools, goals)``), asked before each skill after the first; None:
+            never asked. Its scores are kept in :attr:`monitor_log` whether or not
+            ``config.stop_ratio`` acts on them.
     """
 
     def __init__(self, policy: PolicyFn, tools: Sequence[int], goals: Sequence[torch.Tensor], action_dim: int,
