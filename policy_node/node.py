@@ -230,7 +230,9 @@ class PolicyNode(LifecycleNode):
         started = self._maybe_start()
         response.success = True
         response.message = (f"executing plan {self.plan['plan_id']}" if started else
-                            f"plan {self.plan['plan_id']} starts once its subgoal images and a complete observation are in")
+                            f"plan {self.plan['plan_id']} starts once its subgoal images"
+                            f"{', its goal images (the plan monitor)' if self.executor_cfg.stop_ratio > 0 else ''}"
+                            f" and a complete observation are in")
         return response
 
     def stop_callback(self, request, response):
