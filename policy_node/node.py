@@ -210,14 +210,12 @@ class PolicyNode(LifecycleNode):
 
     def subgoal_callback(self, i: int, kind: str, msg: Image) -> None:
         """A decoded subgoal image (latched)."""
-        arr = ma.depth_image_to_metres(msg) if kind == "depth" else ma.image_to_numpy(msg, "rgb8")
-        self.subgoals[(i, kind)] = (ma.time_to_nanoseconds(msg.header.stamp), arr)
+        self.subgoals[(i, kind)] = _stamped_image(kind, msg)
         self._maybe_start()
 
     def goal_callback(self, kind: str, msg: Image) -> None:
         """A goal image (latched): the plan monitor's reference."""
-        arr = ma.depth_image_to_metres(msg) if kind == "depth" else ma.image_to_numpy(msg, "rgb8")
-        self.goal[kind] = (ma.time_to_nanoseconds(msg.header.stamp), arr)
+        self.goal[kind] = _stamped_image(kind, msg)
         self._maybe_start()
 
     def start_callback(self, request, response):
@@ -423,6 +421,12 @@ class PolicyNode(LifecycleNode):
                                       values, "diffskill_policy")
         self.diag_pub.publish(ma.diagnostic_array([status], Header(stamp=self.get_clock().now().to_msg()),
                                                   msg_cls=DiagnosticArray))
+
+
+def _stamped_image(kind: str, msg: Image) -> tuple[int, np.ndarray]:
+    """(stamp ns, rgb uint8 (H, W, 3) or depth float32 (H, W) m) of a colour or depth image."""
+    arr = ma.depth_image_to_metres(msg) if kind == "depth" else ma.image_to_numpy(msg, "rgb8")
+    return ma.time_to_nanoseconds(msg.header.stamp), arr
 
 
 def _make_policy_node() -> PolicyNode:

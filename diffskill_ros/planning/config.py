@@ -237,9 +237,7 @@ class ExecutorConfig:
             raise ValueError("executor repeat_last -1 (auto) must be resolved against the models' run directory "
                              "first (ExecutorConfig.resolve_for_run)")
         tools, goals = list(tools), list(goals)
-        if tools and goals:
-            tools, goals = tools + tools[-1:] * self.repeat_last, goals + goals[-1:] * self.repeat_last
-        return tools, goals
+        return tools + tools[-1:] * self.repeat_last, goals + goals[-1:] * self.repeat_last
 
     def bundle_auto(self) -> ExecutorConfig:
         """This config with the settings a bundle may name (``repeat_last``) set to 'auto'."""
