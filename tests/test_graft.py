@@ -53,6 +53,30 @@ def test_the_grafted_policy_is_the_donors_and_the_rest_the_bases(runs, tmp_path)
     assert saved == [record] and (record["tool"], record["donor_members"], record["members"]) == ("rolling_pin", 1, 2)
 
 
+def test_members_mix_the_base_and_the_donor(runs, tmp_path):
+    """--members 1: member 0 stays the base's, member 1 becomes the donor's; the ensemble's action
+    is their mean."""
+    base, donor, out = runs / "base", runs / "donor", tmp_path / "mixed"
+    record = graft_policy(base, "rolling_pin", donor, out, members=[1])
+    assert record["replaced_members"] == [1]
+    b, d, g = (load_skill_models(p, parts=("vae", "skills")) for p in (base, donor, out))
+    k = g.tool_id("rolling_pin")
+    obs, goal = torch.rand(3, 4, 64, 64), torch.rand(3, 4, 64, 64)
+    with torch.no_grad():
+        kept, taken = policy_members(g.policies[k])
+        assert torch.equal(kept(obs, goal)[0], policy_members(b.policies[k])[0](obs, goal)[0])
+        assert torch.equal(taken(obs, goal)[0], d.policies[k](obs, goal)[0])
+        mean = (policy_members(b.policies[k])[0](obs, goal)[0] + d.policies[k](obs, goal)[0]) / 2
+        assert torch.allclose(g.policies[k](obs, goal)[0], mean, atol=1e-6)
+        assert not torch.allclose(g.policies[k](obs, goal)[0], b.policies[k](obs, goal)[0], atol=1e-6)
+    for bad in ([], [2], [1, 1], [-1]):
+        with pytest.raises(ValueError, match="distinct indices"):
+            graft_policy(base, "rolling_pin", donor, tmp_path / f"bad{len(bad)}{bad[:1]}", members=bad)
+    assert main(["--base", str(base), "--tool", "rolling_pin", "--donor", str(donor), "--out", str(tmp_path / "cli"),
+                 "--members", "0"]) == 0
+    assert json.loads((tmp_path / "cli" / "checkpoint.json").read_text())["extra"]["grafts"][-1]["replaced_members"] == [0]
+
+
 def test_donors_that_do_not_fit_are_refused(runs, tmp_path, capsys):
     base, donor = runs / "base", runs / "donor"
     with pytest.raises(ValueError, match="is --base"):

@@ -10,7 +10,10 @@ earlier knife back is a change of that one policy:
 * the donor must see the same inputs: the same task, action layout, policy architecture and
   image normalisation (depth range); its reward statistics do not matter to a policy;
 * a single donor policy grafted into an M-member ensemble fills every member with it (the
-  average of M copies is the policy itself); a donor ensemble needs the same M.
+  average of M copies is the policy itself); a donor ensemble needs the same M;
+* ``--members 2`` replaces only those members (base member i by donor member i), so the ensemble
+  mixes the two policies: its action is the members' mean, e.g. 2/3 base and 1/3 donor
+  (LiftSpread's spatula, docs/RESULTS.md session 43).
 
 ::
 
@@ -28,14 +31,19 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 #: normalisation keys a policy's inputs depend on.
 INPUT_NORMALIZATION = ("depth_near", "depth_far")
 
 
-def graft_policy(base: str | os.PathLike, tool: str, donor: str | os.PathLike, out: str | os.PathLike) -> dict[str, Any]:
+def graft_policy(base: str | os.PathLike, tool: str, donor: str | os.PathLike, out: str | os.PathLike,
+                 members: Sequence[int] | None = None) -> dict[str, Any]:
     """Write ``out``: ``base``'s models with ``tool``'s skill policy taken from ``donor``.
+
+    Args:
+        members: indices of the base's ensemble members to replace (None: all). Member i takes the
+            donor's member i, or the donor's one policy when it has a single member.
 
     Returns:
         The graft record stored in ``checkpoint.json`` (``extra.grafts[-1]``).
@@ -43,7 +51,8 @@ def graft_policy(base: str | os.PathLike, tool: str, donor: str | os.PathLike, o
     Raises:
         CheckpointError: ``base`` or ``donor`` does not load.
         ValueError: ``out`` is ``base``; an unknown tool; the donor's task, action layout, policy
-            architecture, image normalisation or ensemble size does not fit.
+            architecture, image normalisation or ensemble size does not fit; ``members`` is empty,
+            repeats an index or names one outside the ensemble.
     """
     import torch
 
@@ -74,13 +83,18 @@ def graft_policy(base: str | os.PathLike, tool: str, donor: str | os.PathLike, o
     if len(sources) not in (1, len(targets)):
         raise ValueError(f"{donor}: {len(sources)} policy members for {tool!r}; the base has {len(targets)} "
                          f"(a single donor fills every member)")
+    chosen = list(range(len(targets))) if members is None else [int(i) for i in members]
+    if not chosen or len(set(chosen)) != len(chosen) or not all(0 <= i < len(targets) for i in chosen):
+        raise ValueError(f"members {list(members or [])}: need distinct indices in 0..{len(targets) - 1} "
+                         f"(the base's {tool!r} ensemble)")
     with torch.no_grad():
-        for i, member in enumerate(targets):
-            member.load_state_dict(sources[0 if len(sources) == 1 else i].state_dict())
+        for i in chosen:
+            targets[i].load_state_dict(sources[0 if len(sources) == 1 else i].state_dict())
 
     extra = start_derived_run(base, out)
     record = {"tool": tool, "base": str(base), "base_weights": info.get("weights", {}), "donor": str(donor),
-              "donor_weights": dinfo.get("weights", {}), "donor_members": len(sources), "members": len(targets)}
+              "donor_weights": dinfo.get("weights", {}), "donor_members": len(sources), "members": len(targets),
+              "replaced_members": chosen}
     extra["grafts"] = [*extra.get("grafts", []), record]
     # The dataset digest stays the base's: its VAE and heads were trained on it.
     save_checkpoint(out, models, ["skills"], info["dataset_manifest_sha256"], extra=extra)
@@ -98,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tool", required=True, help="the tool whose policy is replaced, e.g. knife")
     p.add_argument("--donor", required=True, metavar="MODELS", help="run directory or bundle the policy comes from")
     p.add_argument("--out", required=True, help="run directory to write (not --base)")
+    p.add_argument("--members", type=int, nargs="+", default=None, metavar="I",
+                   help="replace only these members of the base's ensemble (0-based; member i takes the donor's "
+                        "member i), mixing the two policies (default: all)")
     return p
 
 
@@ -106,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     from diffskill_ros.models.checkpoint import CheckpointError
     try:
-        record = graft_policy(a.base, a.tool, a.donor, a.out)
+        record = graft_policy(a.base, a.tool, a.donor, a.out, members=a.members)
     except (CheckpointError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
