@@ -1,0 +1,269 @@
+"""Where a plan's decoded subgoal puts the dough, against the goal and where the skill put it.
+
+``python -m diffskill_ros.evaluation.subgoal_placement RUN_JSON [--skill-index I] [--axis x]
+[--models DIR] [--json]``: for each episode of an ``evaluate`` run of a planning method, the
+plan's subgoal of skill I is decoded again (the run's models, its stored ``plan.latents``), the
+goal images are rendered again, and the dough's position along one world axis is read off both
+depth images (:func:`visible_dough_centroid`): the camera's points above the work surface.
+Printed: three least-squares slopes and correlations,
+
+* subgoal on goal (both from images): does the planner's subgoal say where the goal wants the
+  dough? (1 = it follows the goal; 0 = one place whatever the goal);
+* placed on subgoal: does the skill's policy put the dough where its subgoal image says? (the
+  episode's ``centroid_after_skill``, the particles' centroid);
+* placed on goal (as ``evaluation.placement``).
+
+``--vae MODELS [MODELS ...] --task T [--configs N]`` measures the VAE alone: each of the first N
+configurations' goal images encoded and decoded again, G(E(goal)), against the goal itself. A
+subgoal can say no more about where the dough goes than its VAE keeps: LiftSpread's bundled VAE
+(8-d, KL weight 1) decodes every goal near one x (slope 0.12, docs/RESULTS.md session 43).
+
+Reading a position off a depth image needs only the camera, so the same measure works on a real
+robot's images. It sees the dough's upper surface only: against the particles' centroid its slope
+is below 1 (LiftSpread goals: 0.76, correlation 0.94; docs/RESULTS.md, session 43), so the two
+image-based positions are compared with each other, not with the particles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from diffskill_ros.evaluation.placement import AXES
+
+#: metres above the surface a point must be to count as dough (the renderer's depth is exact; the
+#: decoded images' depth is blurred over about one pixel, ~1 cm at the board).
+SURFACE_MARGIN = 0.005
+
+
+def work_surface(task) -> tuple[float, np.ndarray, np.ndarray]:
+    """The surface the dough rests on: the top of the task's static box (the cutting board) or,
+    without one, the floor over the whole workspace.
+
+    Returns:
+        (height y in m, footprint lower corner (x, z), upper corner (x, z)) in the simulator frame.
+    """
+    boards = [t for t in task.tools if t.motion == "static" and t.shape == "box"]
+    if not boards:
+        return float(task.physics.floor_height), np.array([-np.inf, -np.inf]), np.array([np.inf, np.inf])
+    top = max(boards, key=lambda t: t.init_pos[1] + t.size[1])
+    c, h = np.asarray(top.init_pos, float), np.asarray(top.size, float)
+    return float(c[1] + h[1]), c[[0, 2]] - h[[0, 2]], c[[0, 2]] + h[[0, 2]]
+
+
+def dough_colored(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels of the dough's hue (light orange: green 55-95% of red, blue under 70%).
+
+    Shading scales all three channels alike, so ratios survive it; the tools' colours (red pin,
+    blue spatula, green gripper, cyan knife) all fail the test. The board's brown passes it, which
+    is why :func:`visible_dough_centroid` also asks for points above the board.
+    """
+    c = np.asarray(rgb, np.float64)
+    r = np.maximum(c[..., 0], 1.0)
+    g, b = c[..., 1] / r, c[..., 2] / r
+    return (c[..., 0] > 40) & (g > 0.55) & (g < 0.95) & (b < 0.7)
+
+
+def visible_dough_centroid(camera, rgb: np.ndarray, depth: np.ndarray, surface: tuple[float, np.ndarray, np.ndarray],
+                           margin: float = SURFACE_MARGIN) -> tuple[np.ndarray, int]:
+    """Centroid of the camera's dough-coloured points that lie above the work surface, inside its
+    footprint (the tools, e.g. the rolling pin resting above the board, are other colours).
+
+    Args:
+        camera: the observation camera (``render.Camera``).
+        rgb: (H, W, 3) uint8 image.
+        depth: (H, W) metric depth, m (NaN: no return).
+        surface: :func:`work_surface`'s (height, footprint low, footprint high).
+        margin: metres above the surface a point must be.
+
+    Returns:
+        ((3,) centroid in m, NaN when no point qualifies; the number of points).
+    """
+    height, lo, hi = surface
+    pts = camera.backproject(depth).reshape(-1, 3)
+    xz = pts[:, [0, 2]]
+    keep = np.isfinite(pts).all(1) & (pts[:, 1] > height + margin) & (xz >= lo).all(1) & (xz <= hi).all(1) \
+        & dough_colored(rgb).reshape(-1)
+    if not keep.any():
+        return np.full(3, np.nan), 0
+    return pts[keep].mean(0), int(keep.sum())
+
+
+def _fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(slope of y on x, correlation); NaN without spread."""
+    if len(x) < 2 or x.std() == 0:
+        return float("nan"), float("nan")
+    return float(np.polyfit(x, y, 1)[0]), float(np.corrcoef(x, y)[0, 1]) if y.std() > 0 else float("nan")
+
+
+def subgoal_placement(run_json: str | Path, skill_index: int = 0, axis: str = "x",
+                      models_dir: str | Path | None = None) -> dict:
+    """Subgoal, goal and placement positions of an evaluate run's episodes (see the module doc).
+
+    Args:
+        run_json: ``<out>/<task>_<method>.json`` of a planning method (rows with ``plan.latents``).
+        skill_index: which skill of the plan (0 = the first).
+        axis: world axis 'x', 'y' or 'z'.
+        models_dir: the models that made the plans (default: the run's own, ``meta.models``).
+
+    Returns:
+        dict with n, the three (slope, corr) pairs ``subgoal_on_goal``, ``placed_on_subgoal``,
+        ``placed_on_goal``, the means, and per-episode rows (index, goal image, subgoal image,
+        placed, goal particles), m.
+
+    Raises:
+        ValueError: unreadable JSON, unknown axis, or no episode with a plan and centroids.
+    """
+    if axis not in AXES:
+        raise ValueError(f"axis must be one of {sorted(AXES)}, not {axis!r}")
+    k = AXES[axis]
+    try:
+        doc = json.loads(Path(run_json).read_text())
+        cfg, episodes = doc["meta"]["config"], doc["episodes"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{run_json}: not an evaluate run ({e})") from e
+    episodes = [ep for ep in episodes if (ep.get("plan") or {}).get("latents")
+                and skill_index < len(ep["plan"]["latents"]) and ep.get("centroid_after_skill")
+                and skill_index < len(ep["centroid_after_skill"]) and ep.get("goal_centroid")]
+    if not episodes:
+        raise ValueError(f"{run_json}: no episode with plan latents and centroids for skill {skill_index}")
+
+    import torch
+
+    from diffskill_ros.models import load_skill_models
+    from diffskill_ros.planning.search import subgoal_images
+    from diffskill_ros.sim.env import DoughEnv
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import make_configuration
+
+    task = load_task(cfg["task"])
+    models = load_skill_models(models_dir or doc["meta"]["models"], parts=("vae",))
+    env = DoughEnv(task, cfg["profile"])
+    surface = work_surface(task)
+    rows = []
+    for ep in episodes:
+        env.reset(make_configuration(task, cfg["split"], int(ep["index"]), cfg["seed"], profile=cfg["profile"]))
+        goal_rgb, goal_depth = env.goal_images()
+        latents = torch.tensor(ep["plan"]["latents"], dtype=torch.float32)
+        sub_rgb, sub_depth = subgoal_images(models, latents[skill_index:skill_index + 1])
+        g, _ = visible_dough_centroid(env.camera, goal_rgb, goal_depth, surface)
+        s, _ = visible_dough_centroid(env.camera, sub_rgb[0], sub_depth[0], surface)
+        rows.append((int(ep["index"]), float(g[k]), float(s[k]), float(ep["centroid_after_skill"][skill_index][k]),
+                     float(ep["goal_centroid"][k])))
+    a = np.array([r[1:] for r in rows], dtype=np.float64)
+    ok = np.isfinite(a).all(1)
+    if not ok.any():
+        raise ValueError(f"{run_json}: no episode whose goal and subgoal images show dough above the work surface")
+    goal_img, sub_img, placed, goal_p = a[ok].T
+    return {"run": str(run_json), "skill_index": skill_index, "axis": axis, "n": int(ok.sum()),
+            "n_without_dough": int((~ok).sum()),
+            "goal_image_mean": float(goal_img.mean()), "subgoal_image_mean": float(sub_img.mean()),
+            "placed_mean": float(placed.mean()), "goal_mean": float(goal_p.mean()),
+            "subgoal_on_goal": _fit(goal_img, sub_img), "placed_on_subgoal": _fit(sub_img, placed),
+            "placed_on_goal": _fit(goal_p, placed), "image_on_particles": _fit(goal_p, goal_img), "rows": rows}
+
+
+def reconstruction_placement(models_dir: str | Path, task_name: str, configs: int = 20, split: str = "test",
+                             axis: str = "x", seed: int = 0, profile: str = "cpu") -> dict:
+    """How well a VAE keeps the dough's position: G(E(goal)) against the goal, both from images.
+
+    Args:
+        models_dir: run directory or bundle (its VAE).
+        task_name: the task whose configurations' goals are encoded.
+        configs: the first this many configurations of ``split``.
+        axis: world axis 'x', 'y' or 'z'.
+        seed, profile: the configurations' generator seed and simulator profile.
+
+    Returns:
+        dict with n, ``recon_on_goal`` (slope, corr), the means and per-configuration rows
+        (index, goal image, reconstruction), m.
+
+    Raises:
+        ValueError: unknown axis, or no reconstruction shows dough above the work surface.
+    """
+    if axis not in AXES:
+        raise ValueError(f"axis must be one of {sorted(AXES)}, not {axis!r}")
+    from diffskill_ros.models import load_skill_models
+    from diffskill_ros.planning.search import subgoal_images
+    from diffskill_ros.sim.env import DoughEnv
+    from diffskill_ros.tasks import load_task
+    from diffskill_ros.tasks.generators import make_configuration
+
+    k, task = AXES[axis], load_task(task_name)
+    models = load_skill_models(models_dir, parts=("vae",))
+    env, surface = DoughEnv(task, profile), work_surface(task)
+    rows = []
+    for i in range(configs):
+        env.reset(make_configuration(task, split, i, seed, profile=profile))
+        rgb, depth = env.goal_images()
+        rec_rgb, rec_depth = subgoal_images(models, models.encode(models.observation(rgb, depth)[None]))
+        g, _ = visible_dough_centroid(env.camera, rgb, depth, surface)
+        r, _ = visible_dough_centroid(env.camera, rec_rgb[0], rec_depth[0], surface)
+        rows.append((i, float(g[k]), float(r[k])))
+    a = np.array([r[1:] for r in rows], dtype=np.float64)
+    ok = np.isfinite(a).all(1)
+    if not ok.any():
+        raise ValueError(f"{models_dir}: no reconstruction shows dough above the work surface")
+    goal, rec = a[ok].T
+    return {"models": str(models_dir), "task": task_name, "axis": axis, "n": int(ok.sum()),
+            "goal_image_mean": float(goal.mean()), "recon_mean": float(rec.mean()),
+            "median_abs_diff": float(np.median(np.abs(rec - goal))), "recon_on_goal": _fit(goal, rec), "rows": rows}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m diffskill_ros.evaluation.subgoal_placement",
+                                description="Does a plan's decoded subgoal say where the goal wants the dough, and "
+                                            "does the skill put it there? Slopes and correlations of positions read "
+                                            "off the subgoal and goal depth images, and of the dough's centroid "
+                                            "after the skill, over an evaluate run's episodes.")
+    p.add_argument("runs", nargs="*", help="evaluate JSONs of a planning method (<out>/<task>_<method>.json)")
+    p.add_argument("--vae", nargs="+", default=None, metavar="MODELS",
+                   help="instead: how well these models' VAEs keep the dough's position, G(E(goal)) against the "
+                        "goal over --configs configurations of --task")
+    p.add_argument("--task", default="LiftSpread", help="--vae: the task (default LiftSpread)")
+    p.add_argument("--configs", type=int, default=20, help="--vae: configurations (default 20)")
+    p.add_argument("--split", default="test", help="--vae: configuration split (default test)")
+    p.add_argument("--skill-index", type=int, default=0, help="which skill of the plan (0 = the first; default 0)")
+    p.add_argument("--axis", choices=sorted(AXES), default="x", help="world axis (default x)")
+    p.add_argument("--models", default=None, help="the models that made the plans (default: each run's own)")
+    p.add_argument("--json", action="store_true", help="one JSON line per run, no table")
+    args = p.parse_args(argv)
+    if bool(args.runs) == bool(args.vae):
+        p.error("give evaluate JSONs or --vae MODELS, not both or neither")
+    try:
+        if args.vae:
+            stats = [reconstruction_placement(m, args.task, args.configs, args.split, args.axis) for m in args.vae]
+        else:
+            stats = [subgoal_placement(r, args.skill_index, args.axis, args.models) for r in args.runs]
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        for s in stats:
+            print(json.dumps({k: v for k, v in s.items() if k != "rows"}))
+        return 0
+    if args.vae:
+        print(f"dough {args.axis} (m) of {args.task}'s goals ({args.split}) and their VAE reconstructions")
+        print("| models | n | goal mean | reconstruction mean | median abs diff | slope / corr |")
+        print("|---|---|---|---|---|---|")
+        for s in stats:
+            print(f"| {s['models']} | {s['n']} | {s['goal_image_mean']:.3f} | {s['recon_mean']:.3f} | "
+                  f"{s['median_abs_diff']:.3f} | {s['recon_on_goal'][0]:.2f} / {s['recon_on_goal'][1]:.2f} |")
+        return 0
+    print(f"dough {args.axis} (m) of skill {args.skill_index}: slope / correlation")
+    print("| run | n | subgoal on goal (images) | placed on subgoal | placed on goal | goal image on particles |")
+    print("|---|---|---|---|---|---|")
+    for s in stats:
+        cells = " | ".join(f"{s[key][0]:.2f} / {s[key][1]:.2f}" for key in
+                           ("subgoal_on_goal", "placed_on_subgoal", "placed_on_goal", "image_on_particles"))
+        print(f"| {s['run']} | {s['n']} | {cells} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
