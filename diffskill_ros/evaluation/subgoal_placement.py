@@ -4,7 +4,8 @@
 [--models DIR] [--json]``: for each episode of an ``evaluate`` run of a planning method, the
 plan's subgoal of skill I is decoded again (the run's models, its stored ``plan.latents``), the
 goal images are rendered again, and the dough's position along one world axis is read off both
-depth images (:func:`visible_dough_centroid`): the camera's points above the work surface.
+depth images (:func:`visible_dough_centroid`): the camera's dough-coloured points above the work
+surface.
 Printed: three least-squares slopes and correlations,
 
 * subgoal on goal (both from images): does the planner's subgoal say where the goal wants the
@@ -16,12 +17,13 @@ Printed: three least-squares slopes and correlations,
 ``--vae MODELS [MODELS ...] --task T [--configs N]`` measures the VAE alone: each of the first N
 configurations' goal images encoded and decoded again, G(E(goal)), against the goal itself. A
 subgoal can say no more about where the dough goes than its VAE keeps: LiftSpread's bundled VAE
-(8-d, KL weight 1) decodes every goal near one x (slope 0.12, docs/RESULTS.md session 43).
+(8-d, KL weight 1) decodes every goal near one x (slope 0.10, docs/RESULTS.md session 43).
 
 Reading a position off a depth image needs only the camera, so the same measure works on a real
-robot's images. It sees the dough's upper surface only: against the particles' centroid its slope
-is below 1 (LiftSpread goals: 0.76, correlation 0.94; docs/RESULTS.md, session 43), so the two
-image-based positions are compared with each other, not with the particles.
+robot's images. It sees the dough's upper, camera-facing surface only: on LiftSpread's 40 test
+goals its x against the particles' centroid has slope 0.98 and correlation 1.00 (the
+``image_on_particles`` column); its z is ~3.5 cm off, the side the camera sees. Subgoal and goal are both
+read off images, so they are compared with each other.
 """
 
 from __future__ import annotations
