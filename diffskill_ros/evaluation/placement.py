@@ -73,6 +73,14 @@ def _dataset_rows(directory: Path, skill: str | None, frame: int, k: int) -> lis
     return rows
 
 
+def slope_and_corr(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(least-squares slope of y on x, correlation); NaN below two points or without spread."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if len(x) < 2 or x.std() == 0:
+        return float("nan"), float("nan")
+    return float(np.polyfit(x, y, 1)[0]), (float(np.corrcoef(x, y)[0, 1]) if y.std() > 0 else float("nan"))
+
+
 def placement_stats(directory: str | Path, skill: str | None = None, at: str = "end",
                     axis: str = "x", after_skill: int = 0) -> dict:
     """Centroid statistics of one dataset directory's demos (those with particles).
@@ -112,11 +120,7 @@ def placement_stats(directory: str | Path, skill: str | None = None, at: str = "
         raise ValueError(f"{directory}: no {missing}")
     dough = np.array([r[1] for r in rows])
     goal = np.array([r[2] for r in rows])
-    slope = corr = float("nan")
-    if len(rows) >= 2 and goal.std() > 0:
-        slope = float(np.polyfit(goal, dough, 1)[0])
-        if dough.std() > 0:
-            corr = float(np.corrcoef(dough, goal)[0, 1])
+    slope, corr = slope_and_corr(goal, dough)
     return {"directory": str(directory), "skill": skill, "at": at, "axis": axis, "n": len(rows),
             "dough_mean": float(dough.mean()), "goal_mean": float(goal.mean()),
             "median_abs_diff": float(np.median(np.abs(dough - goal))), "slope": slope, "corr": corr,

@@ -36,7 +36,7 @@ from typing import Sequence
 
 import numpy as np
 
-from diffskill_ros.evaluation.placement import AXES
+from diffskill_ros.evaluation.placement import AXES, slope_and_corr
 
 #: metres above the surface a point must be to count as dough (the renderer's depth is exact; the
 #: decoded images' depth is blurred over about one pixel, ~1 cm at the board).
@@ -94,13 +94,6 @@ def visible_dough_centroid(camera, rgb: np.ndarray, depth: np.ndarray, surface: 
     if not keep.any():
         return np.full(3, np.nan), 0
     return pts[keep].mean(0), int(keep.sum())
-
-
-def _fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """(slope of y on x, correlation); NaN without spread."""
-    if len(x) < 2 or x.std() == 0:
-        return float("nan"), float("nan")
-    return float(np.polyfit(x, y, 1)[0]), float(np.corrcoef(x, y)[0, 1]) if y.std() > 0 else float("nan")
 
 
 def subgoal_placement(run_json: str | Path, skill_index: int = 0, axis: str = "x",
@@ -166,8 +159,8 @@ def subgoal_placement(run_json: str | Path, skill_index: int = 0, axis: str = "x
             "n_without_dough": int((~ok).sum()),
             "goal_image_mean": float(goal_img.mean()), "subgoal_image_mean": float(sub_img.mean()),
             "placed_mean": float(placed.mean()), "goal_mean": float(goal_p.mean()),
-            "subgoal_on_goal": _fit(goal_img, sub_img), "placed_on_subgoal": _fit(sub_img, placed),
-            "placed_on_goal": _fit(goal_p, placed), "image_on_particles": _fit(goal_p, goal_img), "rows": rows}
+            "subgoal_on_goal": slope_and_corr(goal_img, sub_img), "placed_on_subgoal": slope_and_corr(sub_img, placed),
+            "placed_on_goal": slope_and_corr(goal_p, placed), "image_on_particles": slope_and_corr(goal_p, goal_img), "rows": rows}
 
 
 def reconstruction_placement(models_dir: str | Path, task_name: str, configs: int = 20, split: str = "test",
@@ -214,7 +207,7 @@ def reconstruction_placement(models_dir: str | Path, task_name: str, configs: in
     goal, rec = a[ok].T
     return {"models": str(models_dir), "task": task_name, "axis": axis, "n": int(ok.sum()),
             "goal_image_mean": float(goal.mean()), "recon_mean": float(rec.mean()),
-            "median_abs_diff": float(np.median(np.abs(rec - goal))), "recon_on_goal": _fit(goal, rec), "rows": rows}
+            "median_abs_diff": float(np.median(np.abs(rec - goal))), "recon_on_goal": slope_and_corr(goal, rec), "rows": rows}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
