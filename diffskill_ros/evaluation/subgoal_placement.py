@@ -159,8 +159,10 @@ def subgoal_placement(run_json: str | Path, skill_index: int = 0, axis: str = "x
             "n_without_dough": int((~ok).sum()),
             "goal_image_mean": float(goal_img.mean()), "subgoal_image_mean": float(sub_img.mean()),
             "placed_mean": float(placed.mean()), "goal_mean": float(goal_p.mean()),
-            "subgoal_on_goal": slope_and_corr(goal_img, sub_img), "placed_on_subgoal": slope_and_corr(sub_img, placed),
-            "placed_on_goal": slope_and_corr(goal_p, placed), "image_on_particles": slope_and_corr(goal_p, goal_img), "rows": rows}
+            "subgoal_on_goal": slope_and_corr(goal_img, sub_img),
+            "placed_on_subgoal": slope_and_corr(sub_img, placed),
+            "placed_on_goal": slope_and_corr(goal_p, placed),
+            "image_on_particles": slope_and_corr(goal_p, goal_img), "rows": rows}
 
 
 def reconstruction_placement(models_dir: str | Path, task_name: str, configs: int = 20, split: str = "test",
@@ -207,7 +209,8 @@ def reconstruction_placement(models_dir: str | Path, task_name: str, configs: in
     goal, rec = a[ok].T
     return {"models": str(models_dir), "task": task_name, "axis": axis, "n": int(ok.sum()),
             "goal_image_mean": float(goal.mean()), "recon_mean": float(rec.mean()),
-            "median_abs_diff": float(np.median(np.abs(rec - goal))), "recon_on_goal": slope_and_corr(goal, rec), "rows": rows}
+            "median_abs_diff": float(np.median(np.abs(rec - goal))), "recon_on_goal": slope_and_corr(goal, rec),
+            "rows": rows}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
