@@ -96,6 +96,54 @@ def visible_dough_centroid(camera, rgb: np.ndarray, depth: np.ndarray, surface: 
     return pts[keep].mean(0), int(keep.sum())
 
 
+class _PositionReader:
+    """One task's simulator, camera and work surface and one run's VAE: the dough's position along
+    an axis in a configuration's goal image and in decoded latents (both via
+    :func:`visible_dough_centroid`; NaN where no dough shows)."""
+
+    def __init__(self, task_name: str, models_dir: str | Path, profile: str, axis: str) -> None:
+        from diffskill_ros.models import load_skill_models
+        from diffskill_ros.sim.env import DoughEnv
+        from diffskill_ros.tasks import load_task
+
+        if axis not in AXES:
+            raise ValueError(f"axis must be one of {sorted(AXES)}, not {axis!r}")
+        self.k, self.task, self.profile = AXES[axis], load_task(task_name), profile
+        self.models = load_skill_models(models_dir, parts=("vae",))
+        self.env, self.surface = DoughEnv(self.task, profile), work_surface(self.task)
+
+    def _position(self, rgb: np.ndarray, depth: np.ndarray) -> float:
+        return float(visible_dough_centroid(self.env.camera, rgb, depth, self.surface)[0][self.k])
+
+    def goal(self, split: str, index: int, seed: int) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
+        """(position in the goal image, m; the goal images (rgb, depth)) of one configuration."""
+        from diffskill_ros.tasks.generators import make_configuration
+
+        self.env.reset(make_configuration(self.task, split, index, seed, profile=self.profile))
+        rgb, depth = self.env.goal_images()
+        return self._position(rgb, depth), (rgb, depth)
+
+    def decoded(self, latent) -> float:
+        """Position in the decoding of one latent (D,), m."""
+        from diffskill_ros.planning.search import subgoal_images
+
+        rgb, depth = subgoal_images(self.models, latent.reshape(1, -1))
+        return self._position(rgb[0], depth[0])
+
+    def encoded(self, images: tuple[np.ndarray, np.ndarray]):
+        """E(images): the VAE's latent mean (D,) of an (rgb, depth) pair."""
+        return self.models.encode(self.models.observation(*images)[None])[0]
+
+
+def _finite_rows(rows: list[tuple], what: str) -> np.ndarray:
+    """The rows' values after their first column, where all are finite: (n, columns) float64."""
+    a = np.array([r[1:] for r in rows], dtype=np.float64)
+    ok = np.isfinite(a).all(1)
+    if not ok.any():
+        raise ValueError(f"{what}: no image shows dough above the work surface")
+    return a[ok]
+
+
 def subgoal_placement(run_json: str | Path, skill_index: int = 0, axis: str = "x",
                       models_dir: str | Path | None = None) -> dict:
     """Subgoal, goal and placement positions of an evaluate run's episodes (see the module doc).
@@ -130,33 +178,17 @@ def subgoal_placement(run_json: str | Path, skill_index: int = 0, axis: str = "x
 
     import torch
 
-    from diffskill_ros.models import load_skill_models
-    from diffskill_ros.planning.search import subgoal_images
-    from diffskill_ros.sim.env import DoughEnv
-    from diffskill_ros.tasks import load_task
-    from diffskill_ros.tasks.generators import make_configuration
-
-    task = load_task(cfg["task"])
-    models = load_skill_models(models_dir or doc["meta"]["models"], parts=("vae",))
-    env = DoughEnv(task, cfg["profile"])
-    surface = work_surface(task)
+    reader = _PositionReader(cfg["task"], models_dir or doc["meta"]["models"], cfg["profile"], axis)
     rows = []
     for ep in episodes:
-        env.reset(make_configuration(task, cfg["split"], int(ep["index"]), cfg["seed"], profile=cfg["profile"]))
-        goal_rgb, goal_depth = env.goal_images()
-        latents = torch.tensor(ep["plan"]["latents"], dtype=torch.float32)
-        sub_rgb, sub_depth = subgoal_images(models, latents[skill_index:skill_index + 1])
-        g, _ = visible_dough_centroid(env.camera, goal_rgb, goal_depth, surface)
-        s, _ = visible_dough_centroid(env.camera, sub_rgb[0], sub_depth[0], surface)
-        rows.append((int(ep["index"]), float(g[k]), float(s[k]), float(ep["centroid_after_skill"][skill_index][k]),
+        goal_x, _ = reader.goal(cfg["split"], int(ep["index"]), cfg["seed"])
+        sub_x = reader.decoded(torch.tensor(ep["plan"]["latents"][skill_index], dtype=torch.float32))
+        rows.append((int(ep["index"]), goal_x, sub_x, float(ep["centroid_after_skill"][skill_index][k]),
                      float(ep["goal_centroid"][k])))
-    a = np.array([r[1:] for r in rows], dtype=np.float64)
-    ok = np.isfinite(a).all(1)
-    if not ok.any():
-        raise ValueError(f"{run_json}: no episode whose goal and subgoal images show dough above the work surface")
-    goal_img, sub_img, placed, goal_p = a[ok].T
-    return {"run": str(run_json), "skill_index": skill_index, "axis": axis, "n": int(ok.sum()),
-            "n_without_dough": int((~ok).sum()),
+    kept = _finite_rows(rows, str(run_json))
+    goal_img, sub_img, placed, goal_p = kept.T
+    return {"run": str(run_json), "skill_index": skill_index, "axis": axis, "n": len(kept),
+            "n_without_dough": len(rows) - len(kept),
             "goal_image_mean": float(goal_img.mean()), "subgoal_image_mean": float(sub_img.mean()),
             "placed_mean": float(placed.mean()), "goal_mean": float(goal_p.mean()),
             "subgoal_on_goal": slope_and_corr(goal_img, sub_img),
@@ -183,31 +215,13 @@ def reconstruction_placement(models_dir: str | Path, task_name: str, configs: in
     Raises:
         ValueError: unknown axis, or no reconstruction shows dough above the work surface.
     """
-    if axis not in AXES:
-        raise ValueError(f"axis must be one of {sorted(AXES)}, not {axis!r}")
-    from diffskill_ros.models import load_skill_models
-    from diffskill_ros.planning.search import subgoal_images
-    from diffskill_ros.sim.env import DoughEnv
-    from diffskill_ros.tasks import load_task
-    from diffskill_ros.tasks.generators import make_configuration
-
-    k, task = AXES[axis], load_task(task_name)
-    models = load_skill_models(models_dir, parts=("vae",))
-    env, surface = DoughEnv(task, profile), work_surface(task)
+    reader = _PositionReader(task_name, models_dir, profile, axis)
     rows = []
     for i in range(configs):
-        env.reset(make_configuration(task, split, i, seed, profile=profile))
-        rgb, depth = env.goal_images()
-        rec_rgb, rec_depth = subgoal_images(models, models.encode(models.observation(rgb, depth)[None]))
-        g, _ = visible_dough_centroid(env.camera, rgb, depth, surface)
-        r, _ = visible_dough_centroid(env.camera, rec_rgb[0], rec_depth[0], surface)
-        rows.append((i, float(g[k]), float(r[k])))
-    a = np.array([r[1:] for r in rows], dtype=np.float64)
-    ok = np.isfinite(a).all(1)
-    if not ok.any():
-        raise ValueError(f"{models_dir}: no reconstruction shows dough above the work surface")
-    goal, rec = a[ok].T
-    return {"models": str(models_dir), "task": task_name, "axis": axis, "n": int(ok.sum()),
+        goal_x, images = reader.goal(split, i, seed)
+        rows.append((i, goal_x, reader.decoded(reader.encoded(images))))
+    goal, rec = _finite_rows(rows, str(models_dir)).T
+    return {"models": str(models_dir), "task": task_name, "axis": axis, "n": len(goal),
             "goal_image_mean": float(goal.mean()), "recon_mean": float(rec.mean()),
             "median_abs_diff": float(np.median(np.abs(rec - goal))), "recon_on_goal": slope_and_corr(goal, rec),
             "rows": rows}
