@@ -187,10 +187,12 @@ class EvalConfig:
                                "normalization": c.get("normalization"),
                                "weights": {p: c.get("weights", {}).get(p) for p in parts}}
                 if plan_only:  # a plan depends on the VAE and the heads, not on the policies
-                    from diffskill_ros.models.checkpoint import planning_weights_digest
+                    from diffskill_ros.models.checkpoint import encoder_weights_digest, planning_weights_digest
                     for k in ("policy", "policy_ensemble"):
                         d["models"]["config"].pop(k, None)
                     d["models"]["weights"]["skills"] = planning_weights_digest(self.models_dir())
+                    if self.planner.rerank == 0:  # ... and on the VAE's encoder only, unless it re-ranks
+                        d["models"]["weights"]["vae"] = encoder_weights_digest(self.models_dir())
             except ValueError:
                 d["models"] = ckpt.read_text()
             if self.planner.latent_prior == "data":  # the planner searches where this file says

@@ -89,6 +89,22 @@ def start_derived_run(src: str | os.PathLike, dst: str | os.PathLike) -> dict[st
     return {k: v for k, v in (extra if isinstance(extra, dict) else {}).items() if k not in EXPORT_EXTRAS}
 
 
+def _tensors_digest(path: Path, prefixes: tuple[str, ...]) -> str | None:
+    """SHA-256 of a safetensors file's tensors whose names start with ``prefixes`` (names, shapes,
+    float32 values); None if the file is missing or unreadable."""
+    from safetensors import safe_open
+    h = hashlib.sha256()
+    try:
+        with safe_open(str(path), "pt") as f:
+            for name in sorted(k for k in f.keys() if k.startswith(prefixes)):
+                t = f.get_tensor(name).float().contiguous()
+                h.update(f"{name}|{tuple(t.shape)}|".encode())
+                h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    except (SafetensorError, OSError, ValueError, RuntimeError):
+        return None
+    return h.hexdigest()
+
+
 def planning_weights_digest(run_dir: str | os.PathLike) -> str | None:
     """SHA-256 of the skills part's feasibility and reward tensors (names, shapes, float32 values).
 
@@ -98,17 +114,19 @@ def planning_weights_digest(run_dir: str | os.PathLike) -> str | None:
     in float32: a float16 bundle's heads and their float32 copy in a fine-tuned run are the
     same heads. None if the file is missing or unreadable.
     """
-    from safetensors import safe_open
-    h = hashlib.sha256()
-    try:
-        with safe_open(str(Path(run_dir) / part_file("skills")), "pt") as f:
-            for name in sorted(k for k in f.keys() if k.startswith(PLANNING_PREFIXES)):
-                t = f.get_tensor(name).float().contiguous()
-                h.update(f"{name}|{tuple(t.shape)}|".encode())
-                h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    except (SafetensorError, OSError, ValueError, RuntimeError):
-        return None
-    return h.hexdigest()
+    return _tensors_digest(Path(run_dir) / part_file("skills"), PLANNING_PREFIXES)
+
+
+#: the VAE part's tensors that encode (observation and goal -> latent): all a plan needs of the
+#: VAE unless the planner re-ranks at encode(decode(z)).
+ENCODER_PREFIXES = ("vae.encoder.", "vae.to_stats.")
+
+
+def encoder_weights_digest(run_dir: str | os.PathLike) -> str | None:
+    """SHA-256 of the VAE's encoder tensors (as :func:`planning_weights_digest`): models whose
+    decoder alone was retrained (``train.decoder``) encode, and so plan, as the models they
+    started from. None if the file is missing or unreadable."""
+    return _tensors_digest(Path(run_dir) / part_file("vae"), ENCODER_PREFIXES)
 
 
 def save_checkpoint(run_dir: str | os.PathLike, models: SkillModels, parts: Iterable[str], manifest_digest: str,
