@@ -8,12 +8,23 @@ import numpy as np
 import pytest
 import torch
 
-from diffskill_ros.evaluation.subgoal_placement import (dough_colored, main, reconstruction_placement, subgoal_placement,
-                                                       visible_dough_centroid, work_surface)
+from diffskill_ros.evaluation.subgoal_placement import (dough_colored, latent_readout, main, reconstruction_placement,
+                                                         subgoal_placement, visible_dough_centroid, work_surface)
 from diffskill_ros.tasks import load_task
 
 torch.set_num_threads(1)
 MODELS = "models/LiftSpread"
+
+
+def test_a_linear_readout_finds_a_position_the_latents_keep_and_not_one_they_do_not():
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(30, 8))
+    x = 0.3 + 0.02 * z[:, 2] - 0.01 * z[:, 5]
+    kept = latent_readout(z, x)
+    assert kept["rmse"] < 1e-3 and kept["corr"] > 0.99 and kept["std"] == pytest.approx(np.std(x))
+    lost = latent_readout(z, 0.3 + 0.02 * rng.normal(size=30))
+    assert lost["corr"] < 0.5 and lost["rmse"] > 0.015
+    assert np.isnan(latent_readout(z[:5], x[:5])["rmse"])  # fewer rows than a fit needs
 
 
 def test_the_work_surface_is_the_boards_top_or_the_floor():
@@ -84,6 +95,7 @@ def test_subgoals_that_encode_the_goal_land_where_the_goal_is(lift_spread_goals,
     rec = reconstruction_placement(MODELS, "LiftSpread", configs=4)
     assert [r[2] for r in rec["rows"]] == pytest.approx([r[2] for r in s["rows"]], abs=1e-9)
     assert [r[1] for r in rec["rows"]] == pytest.approx([r[1] for r in s["rows"]], abs=1e-9)
+    assert rec["latent_readout"]["std"] > 0 and np.isnan(rec["latent_readout"]["rmse"])  # 4 goals, 8-d latents
     assert main([str(run), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["n"] == 4
     bad = tmp_path / "bad.json"

@@ -17,7 +17,10 @@ Printed: three least-squares slopes and correlations,
 ``--vae MODELS [MODELS ...] --task T [--configs N]`` measures the VAE alone: each of the first N
 configurations' goal images encoded and decoded again, G(E(goal)), against the goal itself. A
 subgoal can say no more about where the dough goes than its VAE keeps: LiftSpread's bundled VAE
-(8-d, KL weight 1) decodes every goal near one x (slope 0.10, docs/RESULTS.md session 43).
+(8-d, KL weight 1) decodes every goal near one x (slope 0.10, docs/RESULTS.md session 43). The
+table's last column (:func:`latent_readout`) says whether the encoder or the decoder lost it: a
+linear map reads the same goals' x off E(goal) within 8 mm (correlation 0.97; session 44), so the
+bundle's decoder does; ``train.decoder`` retrains it alone (slope 0.56).
 
 Reading a position off a depth image needs only the camera, so the same measure works on a real
 robot's images. It sees the dough's upper, camera-facing surface only: on LiftSpread's 40 test
@@ -216,15 +219,49 @@ def reconstruction_placement(models_dir: str | Path, task_name: str, configs: in
         ValueError: unknown axis, or no reconstruction shows dough above the work surface.
     """
     reader = _PositionReader(task_name, models_dir, profile, axis)
-    rows = []
+    rows, latents = [], []
     for i in range(configs):
         goal_x, images = reader.goal(split, i, seed)
-        rows.append((i, goal_x, reader.decoded(reader.encoded(images))))
+        z = reader.encoded(images)
+        latents.append(np.asarray(z, np.float64))
+        rows.append((i, goal_x, reader.decoded(z)))
     goal, rec = _finite_rows(rows, str(models_dir)).T
+    readout = latent_readout(np.array(latents), np.array([r[1] for r in rows], np.float64))
     return {"models": str(models_dir), "task": task_name, "axis": axis, "n": len(goal),
             "goal_image_mean": float(goal.mean()), "recon_mean": float(rec.mean()),
             "median_abs_diff": float(np.median(np.abs(rec - goal))), "recon_on_goal": slope_and_corr(goal, rec),
-            "rows": rows}
+            "latent_readout": readout, "rows": rows}
+
+
+def latent_readout(latents: np.ndarray, positions: np.ndarray, ridge: float = 1e-3) -> dict[str, float]:
+    """How well the position can be read off the latents by a linear map (leave-one-out).
+
+    Separates the encoder from the decoder: a latent that keeps the position, decoded to an image
+    that does not show it, is the decoder's loss (LiftSpread's bundled VAE: read-out within 8 mm,
+    correlation 0.97, where G(E(goal)) has slope 0.10; docs/RESULTS.md, session 44).
+
+    Args:
+        latents: (n, D) latent means.
+        positions: (n,) the positions they should say, m (NaN rows are left out).
+        ridge: L2 weight of the least-squares fit (for n near D).
+
+    Returns:
+        {'rmse': m, 'corr': of the held-out predictions with the positions, 'std': of the positions};
+        NaNs when fewer than D + 2 rows are finite.
+    """
+    ok = np.isfinite(positions) & np.isfinite(latents).all(1)
+    z, y = latents[ok], positions[ok]
+    n, d = z.shape
+    if n < d + 2:
+        return {"rmse": float("nan"), "corr": float("nan"), "std": float(np.std(y)) if n else float("nan")}
+    a = np.c_[z, np.ones(n)]
+    pred = np.empty(n)
+    for i in range(n):
+        m = np.arange(n) != i
+        w = np.linalg.solve(a[m].T @ a[m] + ridge * np.eye(d + 1), a[m].T @ y[m])
+        pred[i] = a[i] @ w
+    corr = float(np.corrcoef(pred, y)[0, 1]) if np.std(y) > 0 and np.std(pred) > 0 else float("nan")
+    return {"rmse": float(np.sqrt(np.mean((pred - y) ** 2))), "corr": corr, "std": float(np.std(y))}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -261,11 +298,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.vae:
         print(f"dough {args.axis} (m) of {args.task}'s goals ({args.split}) and their VAE reconstructions")
-        print("| models | n | goal mean | reconstruction mean | median abs diff | slope / corr |")
-        print("|---|---|---|---|---|---|")
+        print("| models | n | goal mean | reconstruction mean | median abs diff | slope / corr | "
+              "latent read-out rmse / corr |")
+        print("|---|---|---|---|---|---|---|")
         for s in stats:
+            lr = s["latent_readout"]
             print(f"| {s['models']} | {s['n']} | {s['goal_image_mean']:.3f} | {s['recon_mean']:.3f} | "
-                  f"{s['median_abs_diff']:.3f} | {s['recon_on_goal'][0]:.2f} / {s['recon_on_goal'][1]:.2f} |")
+                  f"{s['median_abs_diff']:.3f} | {s['recon_on_goal'][0]:.2f} / {s['recon_on_goal'][1]:.2f} | "
+                  f"{lr['rmse']:.3f} / {lr['corr']:.2f} |")
         return 0
     print(f"dough {args.axis} (m) of skill {args.skill_index}: slope / correlation")
     print("| run | n | subgoal on goal (images) | placed on subgoal | placed on goal | goal image on particles |")
