@@ -21,7 +21,21 @@ from pathlib import Path
 from typing import Any
 
 from diffskill_ros.evaluation.config import METHOD_NOTES, METHODS, EvalConfig
-from diffskill_ros.planning.config import LAST_SUBGOALS, REPEAT_AUTO, RERANK_AUTO, ExecutorConfig, PlannerConfig
+from diffskill_ros.planning.config import (LAST_SUBGOALS, REPEAT_AUTO, RERANK_AUTO, REWARD_SCALE_AUTO, ExecutorConfig,
+                                          PlannerConfig)
+
+
+def _reward_scale(text: str) -> float:
+    """--reward-scale: 'auto' -> REWARD_SCALE_AUTO, else a finite number >= 0."""
+    if text == "auto":
+        return REWARD_SCALE_AUTO
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a number >= 0, got {text!r}") from None
+    if not (value >= 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a finite number >= 0, got {text!r}")
+    return value
 
 
 def _rerank(text: str) -> int:
@@ -72,12 +86,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="re-score each sequence's best M seeds at the latents of their decoded subgoal images "
                          "and choose by that (0 = off, the reference); default auto: the models' planner.json, "
                          "else 0")
-    ap.add_argument("--reward-scale", type=float, default=p.reward_scale,
-                    help=f"planner reward weight: r_bar = exp(scale * min(R, 0)) ({p.reward_scale:g}, the reference); "
-                         f"higher trades the subgoals' feasibility for reaching the goal")
-    ap.add_argument("--last-subgoal", default=p.last_subgoal, choices=LAST_SUBGOALS,
+    ap.add_argument("--reward-scale", type=_reward_scale, default=REWARD_SCALE_AUTO, metavar="S",
+                    help=f"planner reward weight: r_bar = exp(S * min(R, 0)) ({p.reward_scale:g}, the reference); "
+                         f"higher trades the subgoals' feasibility for reaching the goal; default auto: the "
+                         f"models' planner.json, else {p.reward_scale:g}")
+    ap.add_argument("--last-subgoal", default="auto", choices=LAST_SUBGOALS,
                     help="the last skill's goal image: its decoded subgoal (the reference), the goal image itself, "
-                         "or the goal through the VAE (goal_decoded)")
+                         "or the goal through the VAE (goal_decoded); default auto: the models' planner.json, "
+                         "else decoded")
     ap.add_argument("--planner-autograd", action="store_true",
                     help="planner gradients by autograd over the whole batch instead of the fused chunked kernel "
                          "(same loss; slower on CPU)")

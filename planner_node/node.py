@@ -38,8 +38,9 @@ class PlannerNodeConfig:
         threads: torch CPU threads (plans depend on it).
         sensor_qos: 'sensor_data' (best effort, the contract) or 'reliable' (lockstep runs).
         camera_frame: frame id of the subgoal images.
-        planner: planner settings (objective and latent_prior 'auto', rerank -1: the models'
-            ``planner.json``, else the reference's product / standard / 0).
+        planner: planner settings (objective, latent_prior and last_subgoal 'auto', rerank and
+            reward_scale -1: the models' ``planner.json``, else the reference's product / standard /
+            decoded / 0 / 10).
     """
 
     task: str = "LiftSpread"

@@ -16,3 +16,5 @@ planner_node:
       seed: 0
       dtype: auto
       objective: auto       # auto = the models' planner.json (e.g. log for GatherTransport), else product
+      reward_scale: -1.0    # -1 = auto: the models' planner.json, else 10
+      last_subgoal: auto    # auto = the models' planner.json (e.g. goal_decoded), else decoded

@@ -219,6 +219,49 @@ def test_auto_rerank_is_the_run_directorys_planner_json(tmp_path):
         p.parse_args(["--task", "Lift", "--rerank", "-3"])
 
 
+def test_auto_reward_scale_and_last_subgoal_are_the_run_directorys_planner_json(tmp_path):
+    import numpy as np
+
+    from diffskill_ros.evaluate import build_parser, config_from_args
+    from diffskill_ros.planning import plan_goal_images, resolve_for_run, score_terms
+    from diffskill_ros.planning.config import REWARD_SCALE_AUTO
+    auto = PlannerConfig(reward_scale=REWARD_SCALE_AUTO, last_subgoal="auto")
+    r = resolve_for_run(auto, tmp_path)  # no planner.json: the reference
+    assert (r.reward_scale, r.last_subgoal) == (10.0, "decoded")
+    (tmp_path / "planner.json").write_text('{"reward_scale": 40, "last_subgoal": "goal_decoded"}')
+    r = resolve_for_run(auto, tmp_path)
+    assert (r.reward_scale, r.last_subgoal) == (40, "goal_decoded")
+    explicit = resolve_for_run(PlannerConfig(reward_scale=10.0, last_subgoal="decoded"), tmp_path)
+    assert (explicit.reward_scale, explicit.last_subgoal) == (10.0, "decoded")  # explicit wins
+    for bad, match in (('{"reward_scale": -1}', "reward_scale"), ('{"reward_scale": "40"}', "reward_scale"),
+                       ('{"reward_scale": true}', "reward_scale"), ('{"last_subgoal": "auto"}', "last_subgoal"),
+                       ('{"last_subgoal": "image"}', "last_subgoal")):
+        (tmp_path / "planner.json").write_text(bad)
+        with pytest.raises(ValueError, match=match):
+            resolve_for_run(auto, tmp_path)
+    with pytest.raises(ValueError, match="reward_scale"):
+        PlannerConfig(reward_scale=-2.0)
+    # never planned, nor its images chosen, with an unresolved setting
+    with pytest.raises(ValueError, match="resolved"):
+        score_terms(torch.ones(2, 2), torch.zeros(2), PlannerConfig(reward_scale=REWARD_SCALE_AUTO))
+    with pytest.raises(ValueError, match="resolved"):
+        plan_goal_images(None, torch.zeros(2, 8), (np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64), np.float32)),
+                         PlannerConfig(last_subgoal="auto"))
+    # evaluate: 'auto' by default, the bundle's value, an explicit one wins
+    p = build_parser()
+    a = p.parse_args(["--task", "Lift"])
+    assert (a.reward_scale, a.last_subgoal) == (REWARD_SCALE_AUTO, "auto")
+    (tmp_path / "planner.json").write_text('{"reward_scale": 25.5, "last_subgoal": "goal"}')
+    args = ["--task", "Lift", "--models", str(tmp_path), "--out", str(tmp_path / "o")]
+    cfg = config_from_args(p.parse_args(args))
+    assert (cfg.planner.reward_scale, cfg.planner.last_subgoal) == (25.5, "goal")
+    cfg = config_from_args(p.parse_args(args + ["--reward-scale", "10", "--last-subgoal", "decoded"]))
+    assert (cfg.planner.reward_scale, cfg.planner.last_subgoal) == (10.0, "decoded")
+    for bad in ("-1", "inf", "x"):
+        with pytest.raises(SystemExit):
+            p.parse_args(["--task", "Lift", "--reward-scale", bad])
+
+
 def test_log_objective_recovers_a_subgoal_whose_feasibility_starts_saturated_at_zero():
     """With the reference's product loss a seed whose first feasibility starts far below the floor
     gets (almost) no gradient toward it; the log objective climbs out and finds the plan."""

@@ -16,26 +16,35 @@ OBJECTIVES = ("product", "log", "auto")
 PLANNER_JSON = "planner.json"
 #: where the planner's seeds and ball live ('auto': the run directory's ``planner.json``).
 LATENT_PRIORS = ("standard", "data", "auto")
-#: what a plan's last skill is given as its goal image (``PlannerConfig.last_subgoal``).
-LAST_SUBGOALS = ("decoded", "goal", "goal_decoded")
+#: what a plan's last skill is given as its goal image (``PlannerConfig.last_subgoal``; 'auto':
+#: the run directory's ``planner.json``, else 'decoded').
+LAST_SUBGOALS = ("decoded", "goal", "goal_decoded", "auto")
+#: ``PlannerConfig.reward_scale`` 'auto': the run directory's ``planner.json``, else 10.
+REWARD_SCALE_AUTO = -1.0
 #: ``PlannerConfig.rerank`` 'auto': the run directory's ``planner.json``, else 0.
 RERANK_AUTO = -1
 #: ``ExecutorConfig.repeat_last`` 'auto': the run directory's ``planner.json``, else 0.
 REPEAT_AUTO = -1
 #: the settings ``planner.json`` may name, with their valid values there (rerank, repeat_last: an
-#: int >= 0); repeat_last is an ExecutorConfig field, the others PlannerConfig's.
+#: int >= 0; reward_scale: a number >= 0); repeat_last is an ExecutorConfig field, the others
+#: PlannerConfig's.
 BUNDLE_SETTINGS = {"objective": ("product", "log"), "latent_prior": ("standard", "data"), "rerank": "an integer >= 0",
+                   "reward_scale": "a number >= 0", "last_subgoal": LAST_SUBGOALS[:-1],
                    "repeat_last": "an integer >= 0"}
 _EXECUTOR_SETTINGS = ("repeat_last",)
 #: what 'auto' means without ``planner.json`` (the reference).
-_REFERENCE = {"objective": "product", "latent_prior": "standard", "rerank": 0, "repeat_last": 0}
+_REFERENCE = {"objective": "product", "latent_prior": "standard", "rerank": 0, "reward_scale": 10.0,
+              "last_subgoal": "decoded", "repeat_last": 0}
 #: each setting's 'auto' value in its config
-_AUTO = {"objective": "auto", "latent_prior": "auto", "rerank": RERANK_AUTO, "repeat_last": REPEAT_AUTO}
+_AUTO = {"objective": "auto", "latent_prior": "auto", "rerank": RERANK_AUTO, "reward_scale": REWARD_SCALE_AUTO,
+         "last_subgoal": "auto", "repeat_last": REPEAT_AUTO}
 
 
 def _valid_bundle_value(key: str, value) -> bool:
     if key in ("rerank", "repeat_last"):
         return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+    if key == "reward_scale":
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0
     return value in BUNDLE_SETTINGS[key]
 
 
@@ -70,7 +79,9 @@ class PlannerConfig:
         max_sq_norm: M, every subgoal is projected onto ||z_i||^2 <= M after every step (and at
             the start). Reference min_zlogl -4: -0.5 ||z||^2 >= -4, i.e. M = 8.
         feasibility_floor: f is clamped below at this in the score (0.01).
-        reward_scale: r_bar = exp(reward_scale * min(R, 0)) (10).
+        reward_scale: r_bar = exp(reward_scale * min(R, 0)) (10, the reference). -1
+            (:data:`REWARD_SCALE_AUTO`, the entry points' default): the models' ``planner.json``,
+            else 10.
         feasibility_bonus: loss = -score - feasibility_bonus * sum_i f_i (0.01).
         objective: 'product' (the reference's loss above) or 'log' (-sum_i log f_i - reward_scale
             min(R, 0): the same maximiser, with gradients where a feasibility is near 0; see
@@ -96,8 +107,9 @@ class PlannerConfig:
             policies were trained toward but where the goal is; the optimised G(z_H) places the
             dough 1.9 px = 2.5 cm from the goal's column, median, on LiftSpread's test
             configurations, G(E(goal)) 0.75 px; yet the pin did worse toward it, -0.022 NI
-            paired; docs/RESULTS.md, session 36). See
-            :func:`~diffskill_ros.planning.search.plan_goal_images`.
+            paired; docs/RESULTS.md, session 36; with a decoder that keeps the dough's place,
+            ``train.decoder``, +0.013, session 44). 'auto' (the entry points' default): the models'
+            ``planner.json``, else 'decoded'. See :func:`~diffskill_ros.planning.search.plan_goal_images`.
         latent_prior: where seeds and ball live. 'standard' (the reference): z ~ N(0, I) and
             ||z||^2 <= M. 'data': in the training images' latent distribution, the models'
             :class:`~diffskill_ros.models.latent_prior.LatentPrior` (mean m, std s per dimension):
@@ -134,8 +146,10 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.horizon < 0 or self.n_seeds < 1 or self.iterations < 0 or self.top_k < 1:
             raise ValueError(f"need horizon >= 0, n_seeds >= 1, iterations >= 0, top_k >= 1; got {self}")
-        if not (self.lr > 0 and self.max_sq_norm > 0 and self.feasibility_floor >= 0 and self.reward_scale >= 0):
-            raise ValueError(f"need lr > 0, max_sq_norm > 0, feasibility_floor >= 0, reward_scale >= 0; got {self}")
+        if not (self.lr > 0 and self.max_sq_norm > 0 and self.feasibility_floor >= 0
+                and (self.reward_scale >= 0 or self.reward_scale == REWARD_SCALE_AUTO)):
+            raise ValueError(f"need lr > 0, max_sq_norm > 0, feasibility_floor >= 0, reward_scale >= 0 (or "
+                             f"{REWARD_SCALE_AUTO:g}, auto); got {self}")
         if self.dtype not in ("float32", "bfloat16", "auto"):
             raise ValueError(f"dtype must be 'float32', 'bfloat16' or 'auto', got {self.dtype!r}")
         if self.last_subgoal not in LAST_SUBGOALS:
@@ -172,13 +186,13 @@ def _resolve(cfg, keys: tuple[str, ...], run_dir: str | os.PathLike):
 
 
 def resolve_for_run(cfg: PlannerConfig, run_dir: str | os.PathLike) -> PlannerConfig:
-    """``cfg`` with its 'auto' settings (``objective``, ``latent_prior``, ``rerank``) replaced by
-    the run directory's ``planner.json``.
+    """``cfg`` with its 'auto' settings (``objective``, ``latent_prior``, ``rerank``,
+    ``reward_scale``, ``last_subgoal``) replaced by the run directory's ``planner.json``.
 
     A bundle can name the planner settings it was validated with (``{"objective": "log"}``,
     models/GatherTransport; ``{"rerank": 10}``); settings the caller chose explicitly win.
     Without the file, or where it names none, 'auto' means the reference's ('product',
-    'standard', 0).
+    'standard', 0, 10, 'decoded').
 
     Raises:
         ValueError: ``planner.json`` is not a JSON object of known settings with valid values.

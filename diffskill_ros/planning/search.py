@@ -135,6 +135,9 @@ def score_terms(feas: torch.Tensor, reward: torch.Tensor, cfg: PlannerConfig) ->
     if cfg.objective == "auto":
         raise ValueError("planner objective 'auto' must be resolved against the models' run directory first "
                          "(diffskill_ros.planning.config.resolve_for_run)")
+    if cfg.reward_scale < 0:
+        raise ValueError("planner reward_scale 'auto' must be resolved against the models' run directory first "
+                         "(diffskill_ros.planning.config.resolve_for_run)")
     r_term = cfg.reward_scale * reward.clamp(max=0.0)
     score = feas.clamp_min(cfg.feasibility_floor).prod(dim=-1) * torch.exp(r_term)
     if cfg.objective == "log":
@@ -358,6 +361,9 @@ def plan_goal_images(models, latents: torch.Tensor, goal: tuple[np.ndarray, np.n
         (rgb uint8 (H, h, w, 3), depth float32 (H, h, w)); what planner_node publishes and the
         policy is given, in process and through ROS alike.
     """
+    if cfg.last_subgoal == "auto":
+        raise ValueError("planner last_subgoal 'auto' must be resolved against the models' run directory first "
+                         "(diffskill_ros.planning.config.resolve_for_run)")
     rgb, depth = subgoal_images(models, latents)
     if cfg.last_subgoal in ("goal", "goal_decoded"):
         g_rgb, g_depth = np.asarray(goal[0], np.uint8), np.asarray(goal[1], np.float32)
