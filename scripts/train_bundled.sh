@@ -34,7 +34,11 @@
 # `evaluate --repeat-last`: more passes of the plan's last skill; default 8 for LiftSpread, whose pin
 # flattens further with each, docs/RESULTS.md session 42, none otherwise), HALF (parts stored as float16 by
 # `python -m diffskill_ros.models.export`; default "skills bc" for LiftSpread, whose run with 3-member
-# policies is 14 MB in float32, none otherwise), LIFTSPREAD_RECIPE (s32, the default: s29, then
+# policies is 14 MB in float32, none otherwise), LAST_SUBGOAL (planner.json's last_subgoal, `evaluate
+# --last-subgoal`; default goal_decoded for LiftSpread's s44 recipe, none otherwise), LIFTSPREAD_RECIPE
+# (s44, the default: s32, then the VAE's decoder retrained with its encoder frozen, `train.decoder`,
+# on 50 lift-first spatula demos and 30 pin demos from where a spatula fine-tuned on them leaves the
+# dough, and the last skill given G(E(goal)), docs/RESULTS.md sessions 44-45; s32: s29, then
 # the pin's policy fine-tuned (FINETUNE_SEED, default 1) on POLICY_CHAINS (default 200) pin demos from where those models' own
 # plan leaves the dough after the spatula (`generate --after-policy`, `train.finetune`, docs/RESULTS.md
 # session 32); s29: the bundle's own demos of docs/RESULTS.md sessions 25-29, i.e. spatula demos,
@@ -125,9 +129,11 @@ for task in "${TASKS[@]}"; do
   # LiftSpread's own recipe (LIFTSPREAD_RECIPE=s29): its demos (step 1) and training flags (step 2)
   ls29=0
   ls32=0
-  recipe=${LIFTSPREAD_RECIPE:-s32}
-  [ "$task" = "LiftSpread" ] && [ "${SYNTHETIC:-0}" != "1" ] && [ "$recipe" = "s29" -o "$recipe" = "s32" ] && ls29=1
-  [ "$ls29" = "1" ] && [ "$recipe" = "s32" ] && ls32=1
+  ls44=0
+  recipe=${LIFTSPREAD_RECIPE:-s44}
+  [ "$task" = "LiftSpread" ] && [ "${SYNTHETIC:-0}" != "1" ] && [ "$recipe" = "s29" -o "$recipe" = "s32" -o "$recipe" = "s44" ] && ls29=1
+  [ "$ls29" = "1" ] && [ "$recipe" != "s29" ] && ls32=1
+  [ "$ls29" = "1" ] && [ "$recipe" = "s44" ] && ls44=1
   if [ "${SYNTHETIC:-0}" = "1" ]; then
     data="data/${task}_synthetic"
     python - "$task" "$data" <<'PY'
@@ -201,6 +207,8 @@ PY
   [ -z "${PLANNER_OBJECTIVE+x}" ] && [ "$ls29" = "1" ] && objective=log
   repeat_last=${REPEAT_LAST-}
   [ -z "${REPEAT_LAST+x}" ] && [ "$task" = "LiftSpread" ] && repeat_last=8
+  last_subgoal=${LAST_SUBGOAL-}
+  [ -z "${LAST_SUBGOAL+x}" ] && [ "$ls44" = "1" ] && last_subgoal=goal_decoded
   half=${HALF-}
   [ -z "${HALF+x}" ] && [ "$task" = "LiftSpread" ] && half="skills bc"
   VAE_ARGS=()
@@ -218,17 +226,21 @@ PY
   python -m diffskill_ros.train --data "$data" --out "$run" --stage bc --threads "$THREADS" \
     --no-progress --no-tensorboard "${EPOCH_ARGS[@]}" "${STAGE_ARGS[@]}"
   # 3. the bundled copy (diffskill_ros.models.export): weights (HALF parts as float16), checkpoint.json,
-  # the latent prior, metrics for provenance, and planner.json with the settings named above
-  planner=$(python - "$objective" "$latent_prior" "$rerank" "$repeat_last" <<'PY'
+  # the latent prior, metrics for provenance, and planner.json with the settings named above. In the
+  # s44 recipe the last skill's goal image goes only with the weights it was measured with (the
+  # retrained decoder), so the s32 models the chains start from are session 43's, planner.json too
+  planner_json() {
+    python - "$objective" "$latent_prior" "$rerank" "$repeat_last" "${1:-}" <<'PY'
 import json, sys
-objective, prior, rerank, repeat_last = sys.argv[1:]
-settings = {k: v for k, v in (("objective", objective), ("latent_prior", prior)) if v}
+objective, prior, rerank, repeat_last, last_subgoal = sys.argv[1:]
+settings = {k: v for k, v in (("objective", objective), ("latent_prior", prior), ("last_subgoal", last_subgoal)) if v}
 for key, value in (("rerank", rerank), ("repeat_last", repeat_last)):
     if value:
         settings[key] = int(value)
 print(json.dumps(settings))
 PY
-)
+  }
+  planner=$(planner_json "$([ "$ls44" = "1" ] || printf %s "$last_subgoal")")
   HALF_ARGS=()
   [ -n "$half" ] && read -r -a ITEMS <<< "$half" && HALF_ARGS=(--half "${ITEMS[@]}")
   python -m diffskill_ros.models.export --run "$run" --out "models/$task" --planner "$planner" "${HALF_ARGS[@]}"
@@ -240,6 +252,22 @@ PY
     python -m diffskill_ros.train.finetune --init "models/$task" --data "${data}_chains" --tools rolling_pin \
       --out "${run}_ft" --threads "$THREADS" --no-progress --seed "${FINETUNE_SEED:-1}"
     python -m diffskill_ros.models.export --run "${run}_ft" --out "models/$task" --planner "$planner" "${HALF_ARGS[@]}"
+  fi
+  if [ "$ls44" = "1" ]; then
+    # 3c. (s44) the VAE's decoder retrained with its encoder frozen (the same latents, so the same
+    # plans) on lift-first spatula demos and on pin demos from where a spatula fine-tuned on them
+    # leaves the dough: images of the dough placed where the goals are, which the s29 demos lack
+    python -m diffskill_ros.generate --task LiftSpread --split train --profile cpu --preset "$PRESET" \
+      --workers "$WORKERS" --out "${data}_liftfirst" --configs 50 --stages "$S" --tools spatula \
+      --skill-opt spatula:lift_restarts=2 --no-progress
+    python -m diffskill_ros.train.finetune --init "models/$task" --data "${data}_liftfirst" --tools spatula \
+      --out "${run}_sp" --threads 2 --seed 0 --no-progress
+    "${G[@]}" --out "${data}_sp_chains" --configs 30 --stages "$S" --tools rolling_pin --after spatula \
+      --after-policy "${run}_sp"
+    python -m diffskill_ros.train.decoder --init "models/$task" --data "${data}_liftfirst" "${data}_sp_chains" \
+      --out "${run}_dec" --threads 2 --no-progress
+    python -m diffskill_ros.models.export --run "${run}_dec" --out "models/$task" --planner "$(planner_json "$last_subgoal")" \
+      "${HALF_ARGS[@]}"
   fi
   du -sh "models/$task"
   # 4. evaluation on the fixed test split with the bundled models
