@@ -265,7 +265,7 @@ def run_evaluation(cfg: EvalConfig, log=print, fresh: bool = False) -> dict[str,
             if plan is not None:
                 ep.plan = {**plan, "reused_from": source}
         if cfg.figure:
-            plan_figure(media / f"config_{i}.png", ep)
+            plan_figure(media / f"config_{i}.png", ep, last_subgoal=cfg.planner.last_subgoal)
         if cfg.video:
             write_video(media / f"config_{i}.mp4", ep, cfg.fps)
         rows.append(ep.summary())

@@ -202,6 +202,13 @@ def test_plan_counts_groups_plans_by_stage():
                      "| a->c | - | 1 | 0.500 |"]
 
 
+def test_plan_figure_captions_say_what_the_last_skill_was_given():
+    from diffskill_ros.evaluation.report import subgoal_captions
+    assert subgoal_captions(["spatula", "rolling_pin"], 2) == ["subgoal 1: spatula", "subgoal 2: rolling_pin"]
+    assert subgoal_captions(["spatula", "rolling_pin"], 2, "goal_decoded")[1] == "subgoal 2: rolling_pin (G(E(goal)))"
+    assert subgoal_captions(["knife"], 2, "goal") == ["subgoal 1: knife", "subgoal 2: ? (the goal)"]
+
+
 def test_compare_pairs_runs_by_configuration(tmp_path, capsys):
     """evaluation.compare: the paired mean and its standard error over common indices, per stage,
     and clear errors for files that are not runs or runs of other configurations."""

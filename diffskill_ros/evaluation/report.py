@@ -120,8 +120,23 @@ def json_default(o: Any) -> Any:
     raise TypeError(type(o).__name__)
 
 
-def plan_figure(path: Path, episode, n_exec: int = 8) -> Path:
-    """Initial, decoded subgoals (with the chosen tool), goal; execution frames with the running NI."""
+#: the last subgoal's caption suffix by ``PlannerConfig.last_subgoal``: what its image is
+_LAST_SUBGOAL_CAPTION = {"goal": " (the goal)", "goal_decoded": " (G(E(goal)))"}
+
+
+def subgoal_captions(skills: list[str], n: int, last_subgoal: str = "decoded") -> list[str]:
+    """Captions of a plan figure's ``n`` subgoal images: each one's index and tool, the last one
+    marked when ``last_subgoal`` (``PlannerConfig.last_subgoal``) gave that skill the goal image
+    or its VAE reconstruction instead of a decoded subgoal."""
+    return [f"subgoal {i + 1}: {skills[i] if i < len(skills) else '?'}"
+            + (_LAST_SUBGOAL_CAPTION.get(last_subgoal, "") if i == n - 1 else "") for i in range(n)]
+
+
+def plan_figure(path: Path, episode, n_exec: int = 8, last_subgoal: str = "decoded") -> Path:
+    """Initial, decoded subgoals (with the chosen tool), goal; execution frames with the running NI.
+
+    ``last_subgoal`` (``PlannerConfig.last_subgoal``) names what the last skill was given, so the
+    caption says when its image is the goal or the goal through the VAE, not a decoded subgoal."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -130,7 +145,7 @@ def plan_figure(path: Path, episode, n_exec: int = 8) -> Path:
     skills = (episode.plan or {}).get("skills", [])
     top = [("initial", episode.frames[0].rgb)]
     if sub is not None:
-        top += [(f"subgoal {i + 1}: {skills[i] if i < len(skills) else '?'}", sub[0][i]) for i in range(len(sub[0]))]
+        top += list(zip(subgoal_captions(skills, len(sub[0]), last_subgoal), sub[0]))
     top.append(("goal", episode.goal[0]))
     scored = sorted(episode.ni)
     pick = [scored[int(round(j))] for j in np.linspace(0, len(scored) - 1, min(n_exec, len(scored)))]
