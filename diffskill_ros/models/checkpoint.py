@@ -21,8 +21,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import torch
 from safetensors import SafetensorError
@@ -87,6 +88,20 @@ def start_derived_run(src: str | os.PathLike, dst: str | os.PathLike) -> dict[st
             os.replace(tmp, dst / name)
     extra = read_checkpoint_info(src).get("extra", {})
     return {k: v for k, v in (extra if isinstance(extra, dict) else {}).items() if k not in EXPORT_EXTRAS}
+
+
+def derived_run_cli(job: Callable[[], Mapping[str, Any]]) -> int:
+    """The exit status of a derived-run command (``train.finetune``, ``train.decoder``,
+    ``models.graft``): ``job()``'s record printed as JSON and 0, or, on bad input (a
+    :class:`CheckpointError`, ValueError or FileNotFoundError raised by ``job``), the message on
+    stderr and 2."""
+    try:
+        record = job()
+    except (CheckpointError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(dict(record), indent=1, sort_keys=True))
+    return 0
 
 
 def _tensors_digest(path: Path, prefixes: tuple[str, ...]) -> str | None:

@@ -27,7 +27,6 @@ in ``checkpoint.json``'s ``extra.grafts``; ``python -m diffskill_ros.models.expo
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -121,14 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point; prints the graft record as JSON (exit 2 on bad input)."""
     a = build_parser().parse_args(argv)
-    from diffskill_ros.models.checkpoint import CheckpointError
-    try:
-        record = graft_policy(a.base, a.tool, a.donor, a.out, members=a.members)
-    except (CheckpointError, ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(record, indent=1, sort_keys=True))
-    return 0
+    from diffskill_ros.models.checkpoint import derived_run_cli
+    return derived_run_cli(lambda: graft_policy(a.base, a.tool, a.donor, a.out, members=a.members))
 
 
 if __name__ == "__main__":

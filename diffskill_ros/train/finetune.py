@@ -308,18 +308,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point; prints the run's fine-tune metrics as JSON (exit 2 on bad input)."""
     a = build_parser().parse_args(argv)
-    from diffskill_ros.models.checkpoint import CheckpointError
-    try:
+    from diffskill_ros.models.checkpoint import derived_run_cli
+
+    def job() -> dict[str, Any]:
         cfg = FinetuneConfig(init=a.init, tools=tuple(a.tools), epochs=a.epochs, lr=a.lr, batch_size=a.batch_size,
                              hindsight_p=a.hindsight_p, policy_shift=a.policy_shift, goal_recon_p=a.goal_recon_p,
                              policy_weight_decay=a.policy_weight_decay, val_fraction=a.val_fraction, seed=a.seed,
                              num_threads=a.threads, progress=not a.no_progress)
-        metrics = finetune_policies(a.data, a.out, cfg)
-    except (CheckpointError, ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps({k: v for k, v in metrics.items() if k.startswith("finetune/")}, indent=1, sort_keys=True))
-    return 0
+        return {k: v for k, v in finetune_policies(a.data, a.out, cfg).items() if k.startswith("finetune/")}
+    return derived_run_cli(job)
 
 
 if __name__ == "__main__":
