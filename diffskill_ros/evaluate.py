@@ -25,30 +25,22 @@ from diffskill_ros.planning.config import (LAST_SUBGOALS, REPEAT_AUTO, RERANK_AU
                                           PlannerConfig)
 
 
-def _reward_scale(text: str) -> float:
-    """--reward-scale: 'auto' -> REWARD_SCALE_AUTO, else a finite number >= 0."""
-    if text == "auto":
-        return REWARD_SCALE_AUTO
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'auto' or a number >= 0, got {text!r}") from None
-    if not (value >= 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"expected 'auto' or a finite number >= 0, got {text!r}")
-    return value
+def _auto_or(kind: type, auto: float | int):
+    """An argparse type for a planner setting that may be 'auto' (-> ``auto``, resolved later
+    against the models' planner.json) or a finite ``kind`` (int or float) >= 0."""
+    noun = "an integer" if kind is int else "a number"
 
-
-def _rerank(text: str) -> int:
-    """--rerank: 'auto' -> RERANK_AUTO, else an int >= 0."""
-    if text == "auto":
-        return RERANK_AUTO
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'auto' or an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected 'auto' or an integer >= 0, got {value}")
-    return value
+    def parse(text: str):
+        if text == "auto":
+            return auto
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected 'auto' or {noun} >= 0, got {text!r}") from None
+        if not (0 <= value < float("inf")):  # NaN fails too
+            raise argparse.ArgumentTypeError(f"expected 'auto' or a finite {noun.split()[1]} >= 0, got {text!r}")
+        return value
+    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,11 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where the planner searches: N(0, I) and ||z||^2 <= M (standard, the reference), or the "
                          "training images' latent distribution (data: the models' latent_prior.json); default "
                          "auto: the models' planner.json, else standard")
-    ap.add_argument("--rerank", type=_rerank, default=RERANK_AUTO, metavar="M",
+    ap.add_argument("--rerank", type=_auto_or(int, RERANK_AUTO), default=RERANK_AUTO, metavar="M",
                     help="re-score each sequence's best M seeds at the latents of their decoded subgoal images "
                          "and choose by that (0 = off, the reference); default auto: the models' planner.json, "
                          "else 0")
-    ap.add_argument("--reward-scale", type=_reward_scale, default=REWARD_SCALE_AUTO, metavar="S",
+    ap.add_argument("--reward-scale", type=_auto_or(float, REWARD_SCALE_AUTO), default=REWARD_SCALE_AUTO, metavar="S",
                     help=f"planner reward weight: r_bar = exp(S * min(R, 0)) ({p.reward_scale:g}, the reference); "
                          f"higher trades the subgoals' feasibility for reaching the goal; default auto: the "
                          f"models' planner.json, else {p.reward_scale:g}")
