@@ -128,6 +128,10 @@ def test_episodes_resume_and_ranges_merge(tiny_models, tmp_path):
     cents = np.array(row["centroid_after_skill"])
     assert cents.shape == (3, 3) and np.isfinite(cents).all()
     assert not np.allclose(cents[0], np.asarray(conf.init_particles).mean(0), atol=1e-9)  # frames of the episode, not its start
+    curve = row["centroid_curve"]  # the centroid where the metric was taken: the start, then as the dough moves
+    assert curve.keys() == row["ni_curve"].keys() and "0" in curve
+    assert curve["0"] == pytest.approx(np.asarray(conf.init_particles, dtype=np.float64).mean(0).tolist(), abs=1e-6)
+    assert curve[max(curve, key=int)] == pytest.approx(cents[-1].tolist())
     logs.clear()
     both = run_evaluation(tiny_config(tiny_models, tmp_path, configs=2, **quiet), log=logs.append)
     assert [e["index"] for e in both["episodes"]] == [0, 1] and both["n"] == 2

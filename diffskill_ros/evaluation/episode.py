@@ -59,6 +59,13 @@ class Episode:
         return [[float(v) for v in np.asarray(self.frames[k].particles, dtype=np.float64).mean(0)]
                 for k in self._skill_end_frames()]
 
+    def centroid_curve(self) -> dict[str, list[float]]:
+        """The dough's centroid (x, y, z), m, at the frames where the metric was evaluated (the keys
+        of ``ni_curve``): where the dough drifts between skill ends (LiftSpread's sphere rolls in z
+        while carried and after the spatula lets go; docs/RESULTS.md, session 46)."""
+        return {str(k): [float(v) for v in np.asarray(self.frames[k].particles, dtype=np.float64).mean(0)]
+                for k in sorted(self.ni)}
+
     def skill_end_ni(self) -> list[float]:
         """Normalized improvement where each skill ends (the frame before its tool reset), then at the end."""
         return [self.ni[k] for k in self._skill_end_frames()[:-1] if k in self.ni] + [self.final_ni]
@@ -69,6 +76,7 @@ class Episode:
                 "success": self.success, "steps": sum(f.kind in ("act", "zero") for f in self.frames),
                 "plan": self.plan, "ni_curve": {str(k): v for k, v in sorted(self.ni.items())},
                 "ni_after_skill": self.skill_end_ni(), "centroid_after_skill": self.skill_end_centroids(),
+                "centroid_curve": self.centroid_curve(),
                 "goal_centroid": None if self.goal_centroid is None else [float(v) for v in self.goal_centroid],
                 "wall_s": self.wall_s, **self.extra}
 
