@@ -154,7 +154,7 @@ def test_liftspread_board_inits_have_their_own_x_range():
     original's evaluation pairs, spatula_sphere -> flat_box."""
     wide = load_task("LiftSpread")
     lo, hi = wide.generator["board_sphere_init_x"]
-    assert (lo, hi) == (0.16, 0.42) and wide.generator["version"] == "2"
+    assert (lo, hi) == (0.16, 0.42) and wide.generator["version"] == "3"  # 3: mirrored sampling, the same draws
     narrow = load_task("LiftSpread", {"generator": {"board_sphere_init_x": [0.32, 0.38]}})
     board_inits = 0
     for split, i in [("test", k) for k in range(4)] + [("train", k) for k in range(12)]:
@@ -190,3 +190,39 @@ def test_indices_with_stages_select_configurations_by_stage():
         indices_with_stages(ls, "train", ["flat_box->board_sphere"], 1)
     with pytest.raises(ValueError, match="only"):
         indices_with_stages(ls, "test", ["spatula_sphere"], 3, start=49)
+
+
+@pytest.mark.parametrize("n", [301, 300])
+def test_mirrored_sampling_is_exactly_symmetric_in_z(n):
+    """'mirrored': n points inside the shape whose mass is symmetric about the box's middle z-plane
+    (LiftSpread's sphere must not roll sideways for want of it; shapes.py)."""
+    c = np.array([0.5, 0.2, 0.45])
+    s = shapes.sample_sphere(np.random.default_rng(4), c, 0.05, n=n, method="mirrored")
+    assert s.shape == (n, 3) and np.all(np.linalg.norm(s - c, axis=1) < 0.05)
+    z = np.sort(s[:, 2] - c[2])
+    assert np.allclose(z, -z[::-1], atol=1e-12) and abs(s[:, 2].mean() - c[2]) < 1e-12
+    assert len(np.unique(s.round(9), axis=0)) == n  # no point doubled (an odd n puts one on the plane)
+    j = shapes.sample_sphere(np.random.default_rng(4), c, 0.05, n=n)
+    assert abs(j[:, 2].mean() - c[2]) > 1e-5  # what it fixes: jittered is off-centre
+    b = shapes.sample_box(np.random.default_rng(5), (0.5, 0.1, 0.5), (0.2, 0.04, 0.1), n=n, method="mirrored")
+    assert b.shape == (n, 3) and np.all(np.abs(b - [0.5, 0.1, 0.5]) < [0.1, 0.02, 0.05])
+    with pytest.raises(ValueError, match="unknown sampling"):
+        shapes.sample_sphere(np.random.default_rng(4), c, 0.05, n=n, method="mirror")
+
+
+def test_liftspread_samples_mirrored_and_other_generators_refuse_it():
+    ls = load_task("LiftSpread")
+    assert ls.generator["sampling"] == "mirrored"
+    conf = make_configuration(ls, "test", 0, 0, profile="cpu")
+    assert conf.generator_version == "liftspread-3"
+    z = np.asarray(conf.init_particles, np.float64)[:, 2]
+    assert abs(z.mean() - 0.5) < 1e-6
+    # version 3 changes the particles' sampling only: every drawn parameter is version 2's
+    v2 = load_task("LiftSpread", {"generator": {"sampling": "jittered", "version": "2"}})
+    for split, i in [("test", 0), ("test", 3), ("train", 1), ("train", 2)]:
+        a, b = make_configuration(ls, split, i, 0, profile="cpu"), make_configuration(v2, split, i, 0, profile="cpu")
+        assert a.stage == b.stage and a.params == b.params and len(a.init_particles) == len(b.init_particles)
+        assert all(np.array_equal(a.tool_overrides[k], b.tool_overrides[k]) for k in b.tool_overrides)
+        assert not np.array_equal(a.init_particles, b.init_particles)
+    with pytest.raises(ValueError, match="symmetric in z"):
+        make_configuration(load_task("CutRearrange", {"generator": {"sampling": "mirrored"}}), "test", 0, 0, profile="cpu")

@@ -65,9 +65,11 @@ loss:
 #  - one configuration = one (init, goal) pair drawn from `pairs` for its split.
 generator:
   kind: liftspread
-  version: "2"
+  version: "3"                     # 3: mirrored sampling (2: jittered; the bundles before session 46 were trained on it)
   clearance: 0.002                 # m between the dough and the surface it rests on
-  sampling: jittered               # original: uniform
+  sampling: mirrored               # original: uniform. Jittered, mirrored across the z mid-plane: the scene is
+                                   # symmetric in z, and a jittered sphere of a few hundred particles rolled up to
+                                   # 4 cm sideways when carried, an offset no tool here can undo (session 46)
   particles_by_profile: {}         # explicit counts per profile name; otherwise particle density
   splits: {train: 1000, val: 100, test: 50}
   pairs:                           # (init kind, goal kind), one drawn uniformly per configuration

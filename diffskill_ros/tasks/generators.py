@@ -29,6 +29,7 @@ the gripper as its two finger boxes), and at most ``profile.max_particles`` part
 
 from __future__ import annotations
 
+import copy
 import math
 import zlib
 from dataclasses import dataclass, field
@@ -384,10 +385,23 @@ class _Context:
                 y = max(y, float(t.init_pos[1] + t.size[1]))
         return y
 
+    def sample(self, rng: np.random.Generator, sampler: Callable[..., np.ndarray], *args) -> np.ndarray:
+        """``sampler(rng, *args, n=..., density=..., method=...)`` at this task's count and method.
+
+        'mirrored' samples from a copy of ``rng`` and advances ``rng`` itself by the jittered draw
+        it replaces, so every later draw (goal positions, the pin's start) is the jittered
+        version's: the configurations differ from version 2's in their particles' sampling only.
+        """
+        kw = dict(n=self.n_explicit, density=self.res.particle_density)
+        if self.method != "mirrored":
+            return sampler(rng, *args, method=self.method, **kw)
+        twin = copy.deepcopy(rng)
+        sampler(rng, *args, method="jittered", **kw)
+        return sampler(twin, *args, method="mirrored", **kw)
+
     def sphere_on(self, rng: np.random.Generator, x: float, z: float, r: float) -> np.ndarray:
         y = self.rest_height(x, z) + self.clearance + r
-        return shapes.sample_sphere(rng, (x, y, z), r, n=self.n_explicit, density=self.res.particle_density,
-                                    method=self.method)
+        return self.sample(rng, shapes.sample_sphere, (x, y, z), r)
 
 
 def _u(rng: np.random.Generator, lo_hi) -> float:
@@ -418,8 +432,11 @@ def _params(task: TaskConfig) -> Mapping[str, Any]:
                 raise ValueError(f"task {task.name}: bad {split} pair {pair}; inits {sorted(inits)}, goals {sorted(goals)}")
             if kind == "cut_rearrange" and _CR_STAGES.index(pair[0]) >= _CR_STAGES.index(pair[1]):
                 raise ValueError(f"task {task.name}: pair {pair} goes backwards")
-    if p["sampling"] not in ("jittered", "uniform"):
-        raise ValueError(f"task {task.name}: sampling must be 'jittered' or 'uniform'")
+    if p["sampling"] not in ("jittered", "uniform", "mirrored"):
+        raise ValueError(f"task {task.name}: sampling must be 'jittered', 'uniform' or 'mirrored'")
+    if p["sampling"] == "mirrored" and kind != "liftspread":
+        raise ValueError(f"task {task.name}: sampling 'mirrored' needs shapes symmetric in z (the liftspread "
+                         f"generator's spheres and boxes), not {kind!r}'s")
     if kind == "gather_transport" and p["gathered"] == "simulated" and "simulated" not in _GATHER_BACKENDS:
         import diffskill_ros.tasks.gather_sim  # noqa: F401  (registers itself; needs the simulator)
     if kind == "gather_transport" and p["gathered"] not in _GATHER_BACKENDS:
@@ -455,8 +472,7 @@ def _gen_liftspread(ctx: _Context, rng: np.random.Generator, init_kind: str, goa
         x1 = _u(rng, p["flat_x"])
         size = (w, h, float(p["flat_depth"]))
         centre = (x1, board_top + ctx.clearance + 0.5 * h, board.init_pos[2])
-        goal = shapes.sample_box(rng, centre, size, n=ctx.n_explicit, density=ctx.res.particle_density,
-                                 method=ctx.method)
+        goal = ctx.sample(rng, shapes.sample_box, centre, size)
         params.update(flat_size=size, x_goal=x1)
     # Rolling-pin start: the original's x shift and height above min_y = 2 r + 0.1 (the top of the
     # init sphere had it been on the board, in the original's placement). Ours: the same in our

@@ -13,6 +13,14 @@ Sampling methods:
     exactly ``n`` kept at random. Gives an even particles-per-cell count at the low densities of
     the cpu profile (about 6 per cell), without the holes and clumps of i.i.d. sampling.
   - ``'uniform'`` (the original's): i.i.d. uniform rejection sampling in the shape.
+  - ``'mirrored'``: 'jittered' in the half of the shape below its bounding box's middle z-plane,
+    and that half mirrored across the plane (antithetic sampling), so the particles' mass is
+    exactly symmetric in z. For shapes symmetric about that plane (spheres, boxes, domes). At
+    the cpu profile's few hundred particles a jittered sphere's mass is off-centre enough that
+    it rolls sideways when carried and dropped: LiftSpread's sphere ended 1.2 cm (mean, up to
+    4 cm) off the goal in z, which neither the spatula nor the pin can move it along, and that
+    offset explained most of the episodes below the success threshold (docs/RESULTS.md,
+    session 46). The original's ~30x denser sampling has ~5x less of that asymmetry.
 
 All samplers return float64 arrays (N, 3) in the simulator frame (metres, y up), in random order
 (so the first k particles are a uniform random subset, as the original's "first 1000 particles"
@@ -82,7 +90,8 @@ def sample_inside(rng: np.random.Generator, inside: InsideFn, lo, hi, volume: fl
         lo, hi: axis-aligned bounding box of the shape (3,), metres.
         volume: the shape's volume, m^3 (sets the lattice spacing of 'jittered').
         n: number of points (>= 1).
-        method: 'jittered' or 'uniform' (see module docstring).
+        method: 'jittered', 'uniform' or 'mirrored' (see module docstring; 'mirrored' assumes the
+            shape is symmetric about its bounding box's middle z-plane).
 
     Returns:
         (n, 3) float64 points in random order.
@@ -93,8 +102,10 @@ def sample_inside(rng: np.random.Generator, inside: InsideFn, lo, hi, volume: fl
         raise ValueError(f"n must be >= 1, got {n}")
     if method == "uniform":
         return _rejection(rng, inside, lo, hi, n)
+    if method == "mirrored":
+        return _mirrored(rng, inside, lo, hi, volume, n)
     if method != "jittered":
-        raise ValueError(f"unknown sampling method {method!r}; use 'jittered' or 'uniform'")
+        raise ValueError(f"unknown sampling method {method!r}; use 'jittered', 'uniform' or 'mirrored'")
     # Spacing refined by 0.95 so the lattice yields ~17% more candidates than needed; the surplus
     # is dropped at random, and a shortfall (very small shapes) is filled by rejection sampling.
     spacing = (volume / n) ** (1.0 / 3.0) * 0.95
@@ -110,6 +121,25 @@ def sample_inside(rng: np.random.Generator, inside: InsideFn, lo, hi, volume: fl
         pts = np.concatenate([pts, _rejection(rng, inside, lo, hi, n - len(pts))])
         pts = pts[rng.permutation(n)]
     return pts
+
+
+def _mirrored(rng: np.random.Generator, inside: InsideFn, lo: np.ndarray, hi: np.ndarray, volume: float,
+              n: int) -> np.ndarray:
+    """'jittered' in the half below the middle z-plane, mirrored across it; an odd ``n`` adds one
+    point on the plane (a jittered one moved onto it), which keeps the symmetry."""
+    mid = 0.5 * (lo[2] + hi[2])
+    half_hi = np.array([hi[0], hi[1], mid])
+    half = np.zeros((0, 3)) if n < 2 else sample_inside(
+        rng, lambda p: inside(p) & (p[:, 2] < mid), lo, half_hi, 0.5 * volume, n // 2, "jittered")
+    mirror = half.copy()
+    mirror[:, 2] = 2.0 * mid - mirror[:, 2]
+    parts = [half, mirror]
+    if n % 2:
+        on_plane = sample_inside(rng, lambda p: inside(p) & (p[:, 2] < mid), lo, half_hi, 0.5 * volume, 1, "jittered")
+        on_plane[:, 2] = mid
+        parts.append(on_plane)
+    pts = np.concatenate(parts)
+    return pts[rng.permutation(len(pts))]
 
 
 def _rejection(rng: np.random.Generator, inside: InsideFn, lo: np.ndarray, hi: np.ndarray, n: int) -> np.ndarray:
@@ -136,7 +166,7 @@ def sample_sphere(rng: np.random.Generator, center, radius: float, n: int | None
         center: sphere centre (3,), metres.
         radius: radius, metres.
         n, density: explicit count or particles per m^3 (see :func:`particle_count`).
-        method: 'jittered' or 'uniform'.
+        method: 'jittered', 'uniform' or 'mirrored'.
 
     Returns:
         (n, 3) float64.
@@ -157,7 +187,7 @@ def sample_box(rng: np.random.Generator, center, size, n: int | None = None, den
         center: box centre (3,), metres.
         size: FULL extents (3,), metres (the original's ``width``, not half-extents).
         n, density: explicit count or particles per m^3.
-        method: 'jittered' or 'uniform'.
+        method: 'jittered', 'uniform' or 'mirrored'.
 
     Returns:
         (n, 3) float64.
@@ -179,7 +209,7 @@ def sample_dome(rng: np.random.Generator, base_center, radius: float, height: fl
         radius: horizontal semi-axis (x and z), metres.
         height: vertical semi-axis, metres.
         n, density: explicit count or particles per m^3.
-        method: 'jittered' or 'uniform'.
+        method: 'jittered', 'uniform' or 'mirrored'.
 
     Returns:
         (n, 3) float64, all with y > base_y.
