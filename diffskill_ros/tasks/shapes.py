@@ -20,7 +20,7 @@ Sampling methods:
     it rolls sideways when carried and dropped: LiftSpread's sphere ended 1.2 cm (mean, up to
     4 cm) off the goal in z, which neither the spatula nor the pin can move it along, and that
     offset explained most of the episodes below the success threshold (docs/RESULTS.md,
-    session 46). The original's ~30x denser sampling has ~5x less of that asymmetry.
+    session 46). The original's 35-45x denser (i.i.d.) sampling has ~6x less of that asymmetry.
 
 All samplers return float64 arrays (N, 3) in the simulator frame (metres, y up), in random order
 (so the first k particles are a uniform random subset, as the original's "first 1000 particles"
