@@ -212,7 +212,7 @@ def test_mirrored_sampling_is_exactly_symmetric_in_z(n):
 
 def test_liftspread_samples_mirrored_and_other_generators_refuse_it():
     ls = load_task("LiftSpread")
-    assert ls.generator["sampling"] == "mirrored"
+    assert all(load_task(name).generator["sampling"] == "mirrored" for name in ("LiftSpread", "Lift", "Spread"))
     conf = make_configuration(ls, "test", 0, 0, profile="cpu")
     assert conf.generator_version == "liftspread-3"
     z = np.asarray(conf.init_particles, np.float64)[:, 2]

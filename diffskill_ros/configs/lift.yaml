@@ -55,9 +55,9 @@ loss: {sinkhorn_p: 1, sinkhorn_blur: 0.001, subsample: 500, contact_weight: 0.00
 #  - one configuration = one (init, goal) pair drawn from `pairs` for its split.
 generator:
   kind: liftspread                 # the LiftSpread generator restricted to one stage
-  version: "1"
+  version: "2"                     # 2: mirrored sampling, the same draws as version 1 (lift_spread.yaml)
   clearance: 0.002                 # m between the dough and the surface it rests on
-  sampling: jittered               # original: uniform
+  sampling: mirrored               # original: uniform; jittered, mirrored across the z mid-plane (lift_spread.yaml)
   particles_by_profile: {}         # explicit counts per profile name; otherwise particle density
   splits: {train: 1000, val: 100, test: 50}
   pairs:                           # (init kind, goal kind), one drawn uniformly per configuration
