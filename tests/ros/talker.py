@@ -4,7 +4,9 @@ Parameters: ``period`` (s), ``fail_after`` (s, exit 3 after this long; <= 0 neve
 ``latched`` (also publish a transient-local String on /latched once).
 """
 
+import os
 import sys
+import threading
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -52,8 +54,15 @@ def main() -> int:
     except SystemExit as exc:
         code = int(exc.code or 0)
     finally:
+        # DDS teardown now and then hangs for seconds after a SIGINT (rclpy/Fast DDS, not ours; a CI
+        # run saw it outlast the launcher's 5 s). These tests are about the launcher and the CLIs,
+        # so the talker exits with its code if teardown takes more than 3 s.
+        watchdog = threading.Timer(3.0, os._exit, (code,))
+        watchdog.daemon = True
+        watchdog.start()
         node.destroy_node()
         rclpy.try_shutdown()
+        watchdog.cancel()
     return code
 
 
