@@ -129,13 +129,16 @@ def _mirrored(rng: np.random.Generator, inside: InsideFn, lo: np.ndarray, hi: np
     point on the plane (a jittered one moved onto it), which keeps the symmetry."""
     mid = 0.5 * (lo[2] + hi[2])
     half_hi = np.array([hi[0], hi[1], mid])
-    half = np.zeros((0, 3)) if n < 2 else sample_inside(
-        rng, lambda p: inside(p) & (p[:, 2] < mid), lo, half_hi, 0.5 * volume, n // 2, "jittered")
+
+    def in_half(p: np.ndarray) -> np.ndarray:
+        return inside(p) & (p[:, 2] < mid)
+
+    half = np.zeros((0, 3)) if n < 2 else sample_inside(rng, in_half, lo, half_hi, 0.5 * volume, n // 2, "jittered")
     mirror = half.copy()
     mirror[:, 2] = 2.0 * mid - mirror[:, 2]
     parts = [half, mirror]
     if n % 2:
-        on_plane = sample_inside(rng, lambda p: inside(p) & (p[:, 2] < mid), lo, half_hi, 0.5 * volume, 1, "jittered")
+        on_plane = sample_inside(rng, in_half, lo, half_hi, 0.5 * volume, 1, "jittered")
         on_plane[:, 2] = mid
         parts.append(on_plane)
     pts = np.concatenate(parts)
