@@ -53,18 +53,20 @@ class Episode:
         last = len(self.frames) - 1
         return ends if ends and ends[-1] == last else ends + [last]
 
+    def _centroid(self, k: int) -> list[float]:
+        """The dough's centroid (x, y, z) in frame ``k``, m."""
+        return [float(v) for v in np.asarray(self.frames[k].particles, dtype=np.float64).mean(0)]
+
     def skill_end_centroids(self) -> list[list[float]]:
         """The dough's centroid (x, y, z), m, where each skill ends, then at the end (as :meth:`skill_end_ni`):
         with ``goal_centroid`` it says where a skill put the dough, not only how well (evaluation.placement)."""
-        return [[float(v) for v in np.asarray(self.frames[k].particles, dtype=np.float64).mean(0)]
-                for k in self._skill_end_frames()]
+        return [self._centroid(k) for k in self._skill_end_frames()]
 
     def centroid_curve(self) -> dict[str, list[float]]:
         """The dough's centroid (x, y, z), m, at the frames where the metric was evaluated (the keys
         of ``ni_curve``): where the dough drifts between skill ends (LiftSpread's sphere rolls in z
         while carried and after the spatula lets go; docs/RESULTS.md, session 46)."""
-        return {str(k): [float(v) for v in np.asarray(self.frames[k].particles, dtype=np.float64).mean(0)]
-                for k in sorted(self.ni)}
+        return {str(k): self._centroid(k) for k in sorted(self.ni)}
 
     def skill_end_ni(self) -> list[float]:
         """Normalized improvement where each skill ends (the frame before its tool reset), then at the end."""

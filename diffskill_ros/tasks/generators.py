@@ -528,8 +528,7 @@ def _gen_cut_rearrange(ctx: _Context, rng: np.random.Generator, init_kind: str, 
     size = (_u(rng, p["dough_length"]), float(p["dough_height"]), _u(rng, p["dough_depth"]))
     cx, cz = (float(v) for v in p["dough_center_xz"])
     centre = (cx, ctx.rest_height(cx, cz) + ctx.clearance + 0.5 * size[1], cz)
-    uncut = shapes.sample_box(rng, centre, size, n=ctx.n_explicit, density=ctx.res.particle_density,
-                              method=ctx.method)
+    uncut = ctx.sample(rng, shapes.sample_box, centre, size)
     # Cut at x = cut_x; one side (random) slides away in x (original `cut`).
     cut_x = _u(rng, p["cut_x"])
     slide = _u(rng, p["slide"])
